@@ -1,0 +1,63 @@
+// The one schema block of the pillar_ext operator library.
+//
+// Every op is declared here, once; each backend registers its kernels in its own file
+// (csrc/cpu/<op>.cpp, csrc/cuda/<op>.cu) with TORCH_LIBRARY_IMPL. Fake (meta) kernels and
+// autograd live in Python (pillar_ext/ops/<op>.py). A backward is an op of its own.
+//
+// Built as the Python extension module pillar_ext._C, which has no Python API beyond two
+// build facts: importing it registers the ops under torch.ops.pillar_ext.*. The CMake build
+// defines PILLAR_EXT_NO_PYTHON and yields a plain shared library for
+// torch.ops.load_library.
+
+#include <torch/library.h>
+
+#ifndef PILLAR_EXT_TORCH_VERSION
+#define PILLAR_EXT_TORCH_VERSION "unknown"
+#endif
+
+#ifndef PILLAR_EXT_NO_PYTHON
+#include <Python.h>
+
+extern "C" {
+PyMODINIT_FUNC PyInit__C(void) {
+  static struct PyModuleDef module_def = {
+      PyModuleDef_HEAD_INIT, "_C", "pillar_ext operator library (use torch.ops.pillar_ext)",
+      -1, nullptr};
+  PyObject* module = PyModule_Create(&module_def);
+  if (module == nullptr) return nullptr;
+  // Read by pillar_ext._loader to refuse a build made against another torch.
+  PyModule_AddStringConstant(module, "built_with_torch", PILLAR_EXT_TORCH_VERSION);
+#ifdef PILLAR_EXT_WITH_CUDA
+  PyModule_AddIntConstant(module, "with_cuda", 1);
+#else
+  PyModule_AddIntConstant(module, "with_cuda", 0);
+#endif
+  return module;
+}
+}
+#endif  // PILLAR_EXT_NO_PYTHON
+
+TORCH_LIBRARY(pillar_ext, m) {
+  // Point -> pillar pooling. out [S, C] (0 where empty), argmax [S, C] int64 (-1 where empty).
+  m.def("scatter_max(Tensor src, Tensor index, SymInt num_segments) -> (Tensor, Tensor)");
+  // grad_src [N, C]: grad_src[i, c] = grad_out[index[i], c] if argmax[index[i], c] == i else 0.
+  m.def("scatter_max_backward(Tensor grad_out, Tensor argmax, Tensor index) -> Tensor");
+
+  // Pillar -> point sampling; mode is "bilinear" or "nearest". out [N, C].
+  m.def("bilinear_gather(Tensor grid, Tensor coords, Tensor batch_index, str mode) -> Tensor");
+  // grad_grid [B, C, H, W] (grid_size), channels-last when channels_last is true.
+  m.def(
+      "bilinear_gather_backward(Tensor grad_out, Tensor coords, Tensor batch_index, "
+      "SymInt[] grid_size, str mode, bool channels_last) -> Tensor");
+
+  // Rotated-box overlap; iou_type is "bev" or "3d". [N, M], or [N] when aligned.
+  m.def("box_iou(Tensor a, Tensor b, str iou_type, bool aligned) -> Tensor");
+
+  // Greedy rotated NMS; labels (optional) keep classes apart. keep: int64 indices.
+  m.def(
+      "nms_rotated(Tensor boxes, Tensor scores, Tensor? labels, float iou_threshold, "
+      "str iou_type) -> Tensor");
+
+  // Lowest index of the box strictly containing each point, -1 if none. [N] int64.
+  m.def("points_in_boxes(Tensor points, Tensor boxes, bool bev_only) -> Tensor");
+}

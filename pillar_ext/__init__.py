@@ -1,0 +1,48 @@
+"""pillar_ext: the operator library of pillar-od.
+
+Five ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fake kernel for
+``torch.compile`` and, where differentiable, autograd:
+
+- :func:`scatter_max`: point -> pillar pooling by maximum (with argmax).
+- :func:`bilinear_gather`: pillar -> point sampling (bilinear or nearest).
+- :func:`box_iou_bev`, :func:`box_iou_3d`: rotated-box IoU.
+- :func:`nms_rotated`, :func:`batched_nms_rotated`: greedy rotated NMS.
+- :func:`points_in_boxes`: which box contains each point.
+
+Boxes are ``(x, y, z, l, w, h, heading)``: geometric centre, length along the heading, heading
+in radians counter-clockwise about +z from +x. When the compiled library is missing, the
+references run instead (see :func:`has_compiled_ops`).
+"""
+
+from . import _loader
+from .ops.bilinear_gather import bilinear_gather
+from .ops.box_iou import box_iou_3d, box_iou_bev
+from .ops.nms_rotated import batched_nms_rotated, nms_rotated
+from .ops.points_in_boxes import points_in_boxes
+from .ops.scatter_max import scatter_max
+
+
+def has_compiled_ops() -> bool:
+    """True when the compiled library is loaded (CPU kernels, and CUDA kernels if built with
+    CUDA); False when the pure-torch references run, e.g. with PILLAR_EXT_FORCE_REFERENCE=1."""
+    return _loader.LOADED
+
+
+def compiled_ops_status() -> str:
+    """One line saying which implementation runs and why."""
+    if not _loader.LOADED:
+        return f"pure-torch references ({_loader.NOT_LOADED_REASON})"
+    return "compiled kernels (CPU" + (" + CUDA)" if _loader.BUILT_WITH_CUDA else ")")
+
+
+__all__ = [
+    "batched_nms_rotated",
+    "bilinear_gather",
+    "box_iou_3d",
+    "box_iou_bev",
+    "compiled_ops_status",
+    "has_compiled_ops",
+    "nms_rotated",
+    "points_in_boxes",
+    "scatter_max",
+]

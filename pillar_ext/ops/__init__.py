@@ -1,0 +1,1 @@
+"""The public wrappers of the pillar_ext ops (one module per op)."""

@@ -1,0 +1,58 @@
+"""``bilinear_gather``: pillar -> point sampling of a dense feature grid."""
+
+from __future__ import annotations
+
+import torch
+
+from .._loader import use_compiled
+from ..reference.bilinear_gather import bilinear_gather_reference
+from ._checks import FLOAT_DTYPES, INDEX_DTYPES, check_length, check_same_device, check_tensor, validating
+
+MODES = ("bilinear", "nearest")
+
+
+def bilinear_gather(
+    grid: torch.Tensor,
+    coords: torch.Tensor,
+    batch_index: torch.Tensor | None = None,
+    mode: str = "bilinear",
+) -> torch.Tensor:
+    """Samples a feature grid at continuous positions.
+
+    Args:
+        grid: ``[B, C, H, W]`` float features, any memory format (fastest channels-last).
+        coords: ``[N, 2]`` float positions in cell units, column (W axis) first: cell
+            (r, c) covers [c, c+1) x [r, r+1) and holds its value at (c + 0.5, r + 0.5).
+        batch_index: ``[N]`` int64 (int32 accepted) frame of each point, default all 0.
+        mode: ``"bilinear"`` (the four surrounding cell centres) or ``"nearest"``.
+
+    Returns:
+        ``[N, C]`` in the dtype of ``grid``. Neighbours outside the grid contribute zero. This
+        equals ``grid_sample(grid, coords / (W, H) * 2 - 1, mode, padding_mode="zeros",
+        align_corners=False)``; nearest rounds half-way positions to even as grid_sample does.
+
+    Gradient: with respect to ``grid`` only; ``coords`` receives none (positions come from
+    the points and are not learnt).
+    """
+    check_tensor("grid", grid, dims=4, dtypes=FLOAT_DTYPES)
+    check_tensor("coords", coords, dims=2, dtypes=FLOAT_DTYPES, last=2)
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    n = coords.shape[0]
+    if batch_index is None:
+        batch_index = torch.zeros(n, dtype=torch.int64, device=coords.device)
+    check_tensor("batch_index", batch_index, dims=1, dtypes=INDEX_DTYPES)
+    check_length("batch_index", batch_index, n, "coords")
+    check_same_device(grid=grid, coords=coords, batch_index=batch_index)
+    batch_index = batch_index.long()
+    if validating() and n > 0 and grid.shape[0] > 0:
+        low, high = int(batch_index.min()), int(batch_index.max())
+        if low < 0 or high >= grid.shape[0]:
+            raise ValueError(
+                f"batch_index must lie in [0, {grid.shape[0]}) (grid batch), found [{low}, {high}]"
+            )
+    if coords.dtype in (torch.float16, torch.bfloat16):
+        coords = coords.float()  # half precision cannot address a 2560-wide grid exactly
+    if use_compiled("bilinear_gather", grid.device):
+        return torch.ops.pillar_ext.bilinear_gather(grid, coords, batch_index, mode)
+    return bilinear_gather_reference(grid, coords, batch_index, mode)

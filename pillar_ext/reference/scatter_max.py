@@ -1,0 +1,45 @@
+"""Reference of ``scatter_max`` built from ``torch.scatter_reduce``."""
+
+from __future__ import annotations
+
+import torch
+
+
+def scatter_max_reference(
+    src: torch.Tensor, index: torch.Tensor, num_segments: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-segment, per-channel maximum of ``src [N, C]`` over rows grouped by ``index [N]``.
+
+    Returns ``out [num_segments, C]`` (0 for empty segments) and ``argmax [num_segments, C]``
+    int64 (the lowest row index reaching the maximum, -1 for empty segments). Rows with a
+    negative index are skipped. NaN propagates as in ``torch.amax``: a NaN in a segment makes
+    that channel NaN, and the lowest NaN row is its argmax. The gradient of ``out`` flows to
+    the argmax rows only, because ``out`` is gathered from ``src`` at ``argmax``.
+    """
+    n, c = src.shape
+    index = index.long()
+    valid = index >= 0
+    seg = torch.where(valid, index, torch.full_like(index, num_segments))  # parking segment
+    seg2d = seg.unsqueeze(1).expand(n, c)
+    big = torch.iinfo(torch.int64).max
+    with torch.no_grad():
+        peak = torch.full((num_segments + 1, c), float("-inf"), dtype=src.dtype, device=src.device)
+        peak = peak.scatter_reduce(0, seg2d, src, "amax", include_self=True)
+        # NaN wins a segment if any of its rows is NaN; amax propagates NaN on every backend,
+        # but make it explicit rather than rely on it.
+        has_nan = torch.zeros((num_segments + 1, c), dtype=torch.bool, device=src.device)
+        has_nan = has_nan.scatter_reduce(0, seg2d, src.isnan(), "amax", include_self=True)
+        peak = torch.where(has_nan, torch.full_like(peak, float("nan")), peak)
+        at_peak = peak.gather(0, seg2d)
+        wins = (src == at_peak) | (src.isnan() & at_peak.isnan())
+        rows = torch.arange(n, device=src.device).unsqueeze(1).expand(n, c)
+        candidates = torch.where(wins, rows, torch.full_like(rows, big))
+        argmax = torch.full((num_segments + 1, c), big, dtype=torch.int64, device=src.device)
+        argmax = argmax.scatter_reduce(0, seg2d, candidates, "amin", include_self=True)
+        argmax = argmax[:num_segments]
+        argmax = torch.where(argmax == big, torch.full_like(argmax, -1), argmax)
+    filled = argmax >= 0
+    cols = torch.arange(c, device=src.device).unsqueeze(0).expand_as(argmax)
+    out = src[argmax.clamp(min=0), cols]
+    out = torch.where(filled, out, torch.zeros_like(out))
+    return out, argmax
