@@ -1,0 +1,439 @@
+"""The configuration of a PillarOD model and its training, as typed dataclasses.
+
+Every default is the paper's value (Wang et al., ECCV 2020, and its released code where
+the paper is silent). Presets in ``configs/*.yaml`` hold only overrides of these defaults;
+``--set a.b=value`` overrides single keys on the command line. Everything is validated as
+it is applied (see :mod:`pillar_od.configtools`), and the resolved config is saved beside
+every checkpoint and inside it.
+
+    cfg = load_config("configs/synthetic_tiny.yaml", ["train.steps=100"])
+    cfg.model.backbone.channels        # (128, 128, 256) unless overridden
+
+Grid convention (DESIGN §2): a grid is (range minimum, cell size, shape). In cell units,
+cell (row r, column c) covers [c, c+1) x [r, r+1) and its feature sits at (c + 0.5, r + 0.5);
+the column is the first coordinate (x for BEV, azimuth for the cylindrical view).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Sequence
+
+import yaml
+
+from .configtools import ConfigError, apply_overrides, parse_assignment, read_yaml, to_dict
+from .data.frame import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+CLASS_TYPES = {"vehicle": TYPE_VEHICLE, "pedestrian": TYPE_PEDESTRIAN, "sign": TYPE_SIGN, "cyclist": TYPE_CYCLIST}
+
+# Per-class defaults: box size prior (l, w, h) in metres and the NMS 3D IoU threshold
+# (paper: 0.7 vehicle, 0.2 pedestrian; cyclist and sign follow the pedestrian's small boxes).
+CLASS_DEFAULTS = {
+    "vehicle": ((4.5, 2.0, 1.6), 0.7),
+    "pedestrian": ((0.6, 0.8, 1.8), 0.2),
+    "cyclist": ((1.8, 0.6, 1.8), 0.2),
+    "sign": ((0.2, 0.6, 0.6), 0.2),
+}
+
+
+def _positive(name: str, value: float):
+    if not value > 0 or not math.isfinite(value):
+        raise ValueError(f"{name} must be a positive number, got {value}")
+
+
+def _range(name: str, value: tuple[float, float]):
+    if not (math.isfinite(value[0]) and math.isfinite(value[1]) and value[0] < value[1]):
+        raise ValueError(f"{name} must be (low, high) with low < high, got {list(value)}")
+
+
+@dataclass(frozen=True)
+class ClassConfig:
+    """One class the model detects (one classification channel).
+
+    ``size`` and ``nms_iou`` default to the class's values in ``CLASS_DEFAULTS``.
+    """
+
+    name: Literal["vehicle", "pedestrian", "cyclist", "sign"] = "vehicle"
+    size: tuple[float, float, float] | None = None  # size prior (l, w, h), metres
+    center_z: float = 0.0  # prior of the box centre height, metres (regression is relative to it)
+    nms_iou: float | None = None  # 3D IoU above which NMS suppresses a lower-scoring box
+
+    def __post_init__(self):
+        size, iou = CLASS_DEFAULTS[self.name]
+        if self.size is None:
+            object.__setattr__(self, "size", size)
+        if self.nms_iou is None:
+            object.__setattr__(self, "nms_iou", iou)
+
+    def rebase(self, overrides) -> "ClassConfig":
+        """Renaming the class restarts from the new class's defaults (size, NMS IoU)."""
+        name = overrides.get("name", self.name)
+        return self if name == self.name or name not in CLASS_DEFAULTS else ClassConfig(name=name)
+
+    @property
+    def type_id(self) -> int:
+        """The Waymo object type id (1 vehicle, 2 pedestrian, 3 sign, 4 cyclist)."""
+        return CLASS_TYPES[self.name]
+
+    def validate(self):
+        for i, s in enumerate(self.size):
+            _positive(f"size[{i}]", s)
+        if not 0.0 <= self.nms_iou <= 1.0:
+            raise ValueError(f"nms_iou must lie in [0, 1], got {self.nms_iou}")
+
+
+@dataclass(frozen=True)
+class BevGridConfig:
+    """The bird's-eye-view grid: the BEV view's pillars and the backbone's input canvas.
+
+    Points outside ``x_range`` x ``y_range`` x ``z_range`` are ignored by the model. ``shape``
+    is (rows, columns) = (cells along y, cells along x).
+    """
+
+    x_range: tuple[float, float] = (-75.2, 75.2)
+    y_range: tuple[float, float] = (-75.2, 75.2)
+    z_range: tuple[float, float] = (-3.0, 3.0)
+    shape: tuple[int, int] = (512, 512)
+
+    def validate(self):
+        _range("x_range", self.x_range)
+        _range("y_range", self.y_range)
+        _range("z_range", self.z_range)
+        if min(self.shape) < 1:
+            raise ValueError(f"shape must be positive, got {list(self.shape)}")
+
+
+@dataclass(frozen=True)
+class CylindricalGridConfig:
+    """The cylindrical view's grid: columns over azimuth [-pi, pi), rows over z."""
+
+    azimuth_bins: int = 2560
+    z_range: tuple[float, float] = (-3.0, 7.0)
+    z_bins: int = 100
+
+    def validate(self):
+        _range("z_range", self.z_range)
+        if self.azimuth_bins < 1 or self.z_bins < 1:
+            raise ValueError(f"azimuth_bins and z_bins must be positive, got {self.azimuth_bins}, {self.z_bins}")
+
+
+@dataclass(frozen=True)
+class DecorationConfig:
+    """Per-point input features besides x, y, z and the sensor features (intensity,
+    elongation). Each item is computed in every view in ``ModelConfig.views``."""
+
+    center_offsets: bool = True  # offset to the centre of the point's pillar (2 values)
+    mean_offsets: bool = True  # offset to the mean of its pillar's points (x, y, z)
+    point_count: bool = True  # log(1 + points in its pillar)
+    covariance: bool = True  # the 6 entries of its pillar's x, y, z covariance
+
+
+@dataclass(frozen=True)
+class ViewNetConfig:
+    """Per-view CNN: ResNet stages at ``strides``, each upsampled back to the view's full
+    resolution and concatenated (``len(strides) * upsample_channels`` channels)."""
+
+    embed_channels: int = 128  # per-view point embedding scattered into the canvas
+    channels: int = 128
+    blocks: int = 1  # ResNet basic blocks per stage
+    strides: tuple[int, ...] = (1, 2, 2)
+    upsample_channels: int = 128
+
+    def validate(self):
+        if min(self.embed_channels, self.channels, self.blocks, self.upsample_channels) < 1:
+            raise ValueError("embed_channels, channels, blocks and upsample_channels must be positive")
+        if not self.strides or min(self.strides) < 1:
+            raise ValueError(f"strides must be positive integers, got {list(self.strides)}")
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """The PointPillars BEV backbone: block i has ``layers[i]`` 3x3 convolutions with
+    ``channels[i]`` channels, the first at ``strides[i]``; its output is upsampled by
+    ``upsample_strides[i]`` (transposed conv) to ``upsample_channels[i]``; all are
+    concatenated at the common output stride."""
+
+    layers: tuple[int, ...] = (4, 6, 6)
+    channels: tuple[int, ...] = (128, 128, 256)
+    strides: tuple[int, ...] = (2, 1, 2)
+    upsample_strides: tuple[int, ...] = (1, 1, 2)
+    upsample_channels: tuple[int, ...] = (128, 128, 128)
+
+    @property
+    def output_stride(self) -> int:
+        """Output cell size over input cell size."""
+        return self.strides[0] // self.upsample_strides[0]
+
+    def validate(self):
+        n = len(self.layers)
+        lengths = {len(self.channels), len(self.strides), len(self.upsample_strides), len(self.upsample_channels)}
+        if n == 0 or lengths != {n}:
+            raise ValueError(
+                "layers, channels, strides, upsample_strides and upsample_channels must have one entry "
+                f"per block, got lengths {n}, {len(self.channels)}, {len(self.strides)}, "
+                f"{len(self.upsample_strides)}, {len(self.upsample_channels)}"
+            )
+        for name in ("layers", "channels", "strides", "upsample_strides", "upsample_channels"):
+            if min(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be positive, got {list(getattr(self, name))}")
+        stride = 1
+        outputs = []
+        for s, u in zip(self.strides, self.upsample_strides):
+            stride *= s
+            if stride % u:
+                raise ValueError(f"upsample_strides {list(self.upsample_strides)} do not divide the block strides")
+            outputs.append(stride // u)
+        if len(set(outputs)) != 1:
+            raise ValueError(
+                f"every block must reach the same output stride after upsampling, got {outputs} "
+                f"(strides {list(self.strides)}, upsample_strides {list(self.upsample_strides)})"
+            )
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """Classification and regression heads: ``layers`` 3x3 conv + BN + ReLU of ``width``.
+
+    ``heading``: ``"sincos"`` regresses (sin, cos) of the heading and decodes with atan2;
+    ``"direct"`` is the paper's SmoothL1 on the wrapped angle difference. Both keep the
+    direction (the released code's sin(difference) did not). The default was chosen by
+    measurement (docs/results.md).
+    """
+
+    width: int = 128
+    layers: int = 4
+    heading: Literal["sincos", "direct"] = "sincos"
+
+    def validate(self):
+        if self.width < 1 or self.layers < 0:
+            raise ValueError(f"width must be positive and layers non-negative, got {self.width}, {self.layers}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    classes: tuple[ClassConfig, ...] = (ClassConfig(),)
+    point_features: int = 2  # sensor features after x, y, z (intensity, elongation)
+    views: tuple[Literal["bev", "cyv"], ...] = ("bev", "cyv")
+    grid: BevGridConfig = field(default_factory=BevGridConfig)
+    cylindrical: CylindricalGridConfig = field(default_factory=CylindricalGridConfig)
+    interpolation: Literal["bilinear", "nearest"] = "bilinear"
+    decoration: DecorationConfig = field(default_factory=DecorationConfig)
+    pointnet_channels: int = 128
+    view_net: ViewNetConfig = field(default_factory=ViewNetConfig)
+    pointwise_channels: int = 128  # the parallel point-wise branch (one FC layer)
+    fusion_channels: int = 128  # fused point features scattered into the BEV canvas
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+
+    def validate(self):
+        if not self.classes:
+            raise ValueError("classes must name at least one class")
+        names = [c.name for c in self.classes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"classes must not repeat, got {names}")
+        if len(set(self.views)) != len(self.views):
+            raise ValueError(f"views must not repeat, got {list(self.views)}")
+        if self.point_features < 0:
+            raise ValueError(f"point_features must be >= 0, got {self.point_features}")
+        if min(self.pointnet_channels, self.pointwise_channels, self.fusion_channels) < 1:
+            raise ValueError("pointnet_channels, pointwise_channels and fusion_channels must be positive")
+        view_stride = math.prod(self.view_net.strides)
+        shapes = {"bev": self.grid.shape, "cyv": (self.cylindrical.z_bins, self.cylindrical.azimuth_bins)}
+        for view in self.views:
+            h, w = shapes[view]
+            if h % view_stride or w % view_stride:
+                raise ValueError(
+                    f"the {view} grid {h} x {w} must be divisible by the view network's total stride {view_stride}"
+                )
+        total = math.prod(self.backbone.strides)
+        h, w = self.grid.shape
+        if h % total or w % total:
+            raise ValueError(f"grid.shape {[h, w]} must be divisible by the backbone's total stride {total}")
+
+    @property
+    def output_stride(self) -> int:
+        return self.backbone.output_stride
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Focal loss on every output cell and SmoothL1 on the positive ones, each divided by
+    the number of positive cells (the released code summed them unnormalised)."""
+
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    smooth_l1_sigma: float = 3.0
+    cls_weight: float = 1.0
+    reg_weight: float = 1.0
+    # Boxes with fewer LiDAR points than this are not learnt: their cells count neither as
+    # positive nor as negative (the evaluator drops boxes without points likewise).
+    min_box_points: int = 1
+
+    def validate(self):
+        if not 0.0 <= self.focal_alpha <= 1.0:
+            raise ValueError(f"focal_alpha must lie in [0, 1], got {self.focal_alpha}")
+        for name in ("focal_gamma", "cls_weight", "reg_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        _positive("smooth_l1_sigma", self.smooth_l1_sigma)
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    """From output maps to boxes: threshold, top-k, rotated NMS per class, keep."""
+
+    score_threshold: float = 0.05
+    pre_nms_top_k: int = 4096
+    max_boxes: int = 200
+    nms_iou_type: Literal["3d", "bev"] = "3d"
+
+    def validate(self):
+        if not 0.0 <= self.score_threshold < 1.0:
+            raise ValueError(f"score_threshold must lie in [0, 1), got {self.score_threshold}")
+        if self.pre_nms_top_k < 1 or self.max_boxes < 1:
+            raise ValueError("pre_nms_top_k and max_boxes must be positive")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation (paper: y-mirror p = 0.5, rotation U[-pi/4, pi/4], 2 cm jitter)."""
+
+    mirror_y_prob: float = 0.5
+    rotation: tuple[float, float] = (-math.pi / 4, math.pi / 4)
+    scale: tuple[float, float] = (1.0, 1.0)
+    point_jitter: float = 0.02  # metres, standard deviation
+
+    def validate(self):
+        if not 0.0 <= self.mirror_y_prob <= 1.0:
+            raise ValueError(f"mirror_y_prob must lie in [0, 1], got {self.mirror_y_prob}")
+        if self.rotation[0] > self.rotation[1] or self.scale[0] > self.scale[1] or self.scale[0] <= 0:
+            raise ValueError("rotation and scale must be (low, high) with low <= high (scale > 0)")
+        if self.point_jitter < 0:
+            raise ValueError(f"point_jitter must be >= 0, got {self.point_jitter}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    dataset: Literal["synthetic"] = "synthetic"
+    train_split: str = "train"
+    val_split: str = "val"
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    num_workers: int = 4  # DataLoader workers (0: load in the training process)
+
+    def validate(self):
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (paper: Adam, lr 3e-4 warmed up linearly to 3e-3 in 5 of 75 epochs, then
+    cosine to 3e-6; EMA 0.999 of the weights for evaluation)."""
+
+    batch_size: int = 2  # frames per process (per GPU)
+    epochs: int = 75
+    steps: int | None = None  # when set, the schedule counts steps instead of epochs
+    warmup_epochs: float = 5.0
+    warmup_steps: int | None = None  # when set, overrides warmup_epochs
+    lr_start: float = 3e-4
+    lr_peak: float = 3e-3
+    lr_end: float = 3e-6
+    weight_decay: float = 0.0
+    grad_clip_norm: float = 10.0  # 0 disables clipping
+    ema_decay: float = 0.999
+    amp: Literal["auto", "bf16", "fp16", "off"] = "auto"  # auto: bf16 if supported, else fp16 on CUDA
+    channels_last: bool = True
+    seed: int = 0
+    log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
+    checkpoint_every: int = 1000  # steps between checkpoints (and always at the end)
+    eval_every_epochs: int = 0  # 0: evaluate at the end only
+    max_minutes: float | None = None  # stop (with a checkpoint) after this much training time
+    evaluate: bool = True  # evaluate on the validation split at the end
+    val_pictures: int = 4  # validation frames drawn in BEV with ground truth and predictions
+    cpu_threads: int = 0  # torch intra-op threads on the CPU (0: torch's default)
+
+    def validate(self):
+        if self.batch_size < 1 or self.epochs < 1:
+            raise ValueError("batch_size and epochs must be positive")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"steps must be positive when set, got {self.steps}")
+        if self.warmup_epochs < 0 or (self.warmup_steps is not None and self.warmup_steps < 0):
+            raise ValueError("warmup_epochs and warmup_steps must be >= 0")
+        for name in ("lr_start", "lr_peak", "lr_end"):
+            _positive(name, getattr(self, name))
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
+        if self.grad_clip_norm < 0 or self.weight_decay < 0:
+            raise ValueError("grad_clip_norm and weight_decay must be >= 0")
+        if self.log_every < 1 or self.checkpoint_every < 1 or self.eval_every_epochs < 0:
+            raise ValueError("log_every and checkpoint_every must be positive, eval_every_epochs >= 0")
+        if self.cpu_threads < 0 or self.val_pictures < 0:
+            raise ValueError("cpu_threads and val_pictures must be >= 0")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes must be positive when set, got {self.max_minutes}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole run: model, loss, decoding, data and training."""
+
+    name: str = "pillar_od"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self):
+        if not self.name or "/" in self.name or self.name.startswith("."):
+            raise ValueError(f"name must be a plain directory name, got {self.name!r}")
+        if self.model.point_features != 2 and self.data.dataset == "synthetic":
+            raise ValueError(
+                f"model.point_features is {self.model.point_features} but the synthetic dataset "
+                "yields 2 features (intensity, elongation)"
+            )
+
+
+def preset_path(name_or_path: str | Path) -> Path:
+    """``"synthetic_tiny"`` -> ``configs/synthetic_tiny.yaml``; a path is returned as is."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return path
+    candidate = CONFIG_DIR / f"{name_or_path}.yaml"
+    if not candidate.is_file():
+        known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+        raise ConfigError(f"no preset {name_or_path!r}; known presets: {', '.join(known)} (or give a YAML path)")
+    return candidate
+
+
+def load_config(preset: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """The defaults, then the preset's overrides (a name in ``configs/`` or a YAML path),
+    then each ``"a.b=value"`` in ``overrides``. The preset's file name is the default run
+    name. Raises :class:`ConfigError` naming the key path of anything wrong."""
+    config = Config()
+    if preset is not None:
+        path = preset_path(preset)
+        data = read_yaml(path)
+        data.setdefault("name", path.stem)
+        config = apply_overrides(config, data)
+    for text in overrides:
+        config = apply_overrides(config, parse_assignment(text))
+    return config
+
+
+def config_from_dict(data: dict) -> Config:
+    """Rebuilds a saved (resolved) config, e.g. from a checkpoint, validating it."""
+    return apply_overrides(Config(), data)
+
+
+def config_to_dict(config: Config) -> dict:
+    return to_dict(config)
+
+
+def save_config(config: Config, path: str | Path) -> None:
+    """Writes the resolved config as YAML (every field, so the file alone reproduces it)."""
+    Path(path).write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))

@@ -1,0 +1,144 @@
+"""Evaluating a detector on a dataset split: detections, the Waymo-style metric, pictures.
+
+Shared by ``tools/train.py`` (during and after training, on the EMA weights) and
+``tools/eval.py --checkpoint``:
+
+    result = evaluate_detector(model, frames_dataset, config, device, out_dir=run_dir)
+    print(result.table)              # the paper's layout: BEV and 3D AP, by range, LEVEL_1/2
+    result.metrics["bev"]["OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1"]["AP"]
+
+Writes ``metrics.json`` (``{"bev": {name: {"AP", "APH"}}, "3d": {...}}``), ``table.txt``
+and ``bev_<frame>.png`` pictures (ground truth and predictions) into ``out_dir``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from .config import Config
+from .data.frame import Frame, collate
+from .decode import Detections, decode_output
+from .eval.report import waymo_report
+from .eval.waymo import ground_truth_from_frames, predictions_from_detections
+from .visualize import render_bev
+
+
+@dataclass
+class EvalResult:
+    """Attributes: ``metrics`` ``{"bev" | "3d": {name: {"AP", "APH"}}}``; ``table`` text;
+    ``detections`` one per evaluated frame, in dataset order; ``written`` files."""
+
+    metrics: dict
+    table: str
+    detections: list[Detections]
+    frame_ids: list[str]
+    written: list[Path] = field(default_factory=list)
+
+    def headline(self, class_name: str = "VEHICLE", box_type: str = "bev", level: int = 1) -> float:
+        """AP of one class, box type and level, e.g. vehicle LEVEL_1 BEV AP."""
+        return self.metrics[box_type][f"OBJECT_TYPE_TYPE_{class_name}_LEVEL_{level}"]["AP"]
+
+
+def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype for ``train.amp`` on ``device``: bf16 where the GPU supports it,
+    fp16 on older GPUs (V100), none on the CPU unless asked for ("bf16")."""
+    if amp == "off":
+        return None
+    if amp == "bf16":
+        return torch.bfloat16
+    if device.type != "cuda":
+        return None  # "auto" and "fp16" on the CPU: float32 (CPU fp16 autocast is slow and lossy)
+    if amp == "fp16":
+        return torch.float16
+    return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+@torch.no_grad()
+def run_detector(
+    model: torch.nn.Module,
+    frames: Dataset,
+    config: Config,
+    device: torch.device,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    amp_dtype: torch.dtype | None = None,
+) -> tuple[list[Frame], list[Detections]]:
+    """Detections of every frame of ``frames`` (in order) and the frames themselves."""
+    was_training = model.training
+    model.eval()
+    loader = DataLoader(frames, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
+    seen, detections = [], []
+    m = config.model
+    for batch in loader:
+        points = batch.points.to(device, non_blocking=True)
+        point_batch = batch.point_batch.to(device, non_blocking=True)
+        with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+            output = model(points, point_batch, batch.batch_size)
+        for frame, result in zip(batch.frames, decode_output(output, m.classes, m.head.heading, config.decode)):
+            seen.append(frame)
+            detections.append(result.to("cpu") if frame.points.shape[0] else Detections.empty())
+    model.train(was_training)
+    return seen, detections
+
+
+def draw_frames(frames: list[Frame], detections: list[Detections], config: Config, out_dir: Path) -> list[Path]:
+    """BEV pictures of ``frames`` with ground truth and predicted boxes."""
+    grid = config.model.grid
+    paths = []
+    for frame, result in zip(frames, detections):
+        path = out_dir / f"bev_{frame.frame_id}.png"
+        render_bev(
+            frame.points,
+            frame.boxes,
+            result.boxes,
+            x_range=grid.x_range,
+            y_range=grid.y_range,
+            pixels_per_metre=max(4.0, 1024 / (grid.x_range[1] - grid.x_range[0])),
+            labels=frame.labels,
+            path=path,
+        )
+        paths.append(path)
+    return paths
+
+
+def evaluate_detector(
+    model: torch.nn.Module,
+    frames: Dataset,
+    config: Config,
+    device: torch.device,
+    out_dir: str | Path | None = None,
+    pictures: int = 0,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    amp_dtype: torch.dtype | None = None,
+    step: int | None = None,
+) -> EvalResult:
+    """Runs ``model`` over ``frames`` and scores it with the Waymo metric (BEV and 3D,
+    OBJECT_TYPE and RANGE, LEVEL_1 and LEVEL_2) for the configured classes."""
+    seen, detections = run_detector(model, frames, config, device, batch_size, num_workers, amp_dtype)
+    gt = ground_truth_from_frames(seen)
+    pred = predictions_from_detections(
+        [f.frame_id for f in seen],
+        [d.boxes for d in detections],
+        [d.scores for d in detections],
+        [d.labels for d in detections],
+    )
+    classes = [c.name.upper() for c in config.model.classes]
+    report = waymo_report(gt, pred, ("bev", "3d"), classes=classes)
+    metrics = {box_type: result.to_dict() for box_type, result in report.results.items()}
+    result = EvalResult(metrics=metrics, table=report.table, detections=detections, frame_ids=[f.frame_id for f in seen])
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        record = {"step": step, **metrics} if step is not None else metrics
+        (out_dir / "metrics.json").write_text(json.dumps(record, indent=1) + "\n")
+        (out_dir / "table.txt").write_text(report.table)
+        result.written += [out_dir / "metrics.json", out_dir / "table.txt"]
+        if pictures:
+            result.written += draw_frames(seen[:pictures], detections[:pictures], config, out_dir)
+    return result

@@ -1,0 +1,132 @@
+"""PillarOD: the whole detector, from points to per-cell class logits and box regression.
+
+    points [N, 3+F] + frame of each point
+      -> crop to the grid's range
+      -> decorate (pillar statistics in every view) -> PointNet
+      -> per view: embed -> scatter_max into a canvas -> ViewNet -> bilinear gather
+      -> concat [views..., point-wise branch] -> fusion MLP -> scatter_max into the BEV canvas
+      -> PointPillars backbone -> classification and regression heads
+
+All canvases are channels-last (see :mod:`pillar_od.model.pointnet`). The geometry (crop,
+projection, decoration) runs in float32 whatever the autocast dtype; the networks follow
+autocast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..config import ModelConfig
+from ..profiling import NULL_TIMER
+from .backbone import PillarBackbone
+from .decoration import decorate, decoration_width
+from .heads import DetectionHeads
+from .layers import PointMLP
+from .pointnet import gather_from_canvas, scatter_to_canvas
+from .view_net import ViewNet
+from .views import BevView, Grid, build_views
+
+
+@dataclass
+class DetectorOutput:
+    """Dense per-cell predictions on the output grid.
+
+    Attributes:
+        cls_logits: ``[B, K, H, W]`` logits, one channel per configured class.
+        box_regression: ``[B, R, H, W]`` box parameters relative to each cell (R = 7, or 8
+            with a (sin, cos) heading); decoded by :mod:`pillar_od.decode`.
+        grid: the output grid in metres (x along columns, y along rows).
+    """
+
+    cls_logits: torch.Tensor
+    box_regression: torch.Tensor
+    grid: Grid
+
+
+class PillarOD(nn.Module):
+    """The detector of Wang et al. (ECCV 2020), configured by :class:`ModelConfig`."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.views = build_views(config)
+        self.bev = BevView(config.grid)  # the backbone's canvas, whether or not "bev" is a view
+        self.output_grid = self.bev.grid.downsample(config.output_stride)
+        self.channels_last = True
+
+        width = decoration_width(config.point_features, len(self.views), config.decoration)
+        self.pointnet = PointMLP(width, config.pointnet_channels)
+        self.view_embeddings = nn.ModuleDict(
+            {v.name: PointMLP(config.pointnet_channels, config.view_net.embed_channels) for v in self.views}
+        )
+        self.view_nets = nn.ModuleDict({v.name: ViewNet(config.view_net.embed_channels, config.view_net) for v in self.views})
+        self.pointwise = PointMLP(width, config.pointwise_channels)
+        fused = sum(net.out_channels for net in self.view_nets.values()) + config.pointwise_channels
+        self.fusion = PointMLP(fused, config.fusion_channels)
+        self.backbone = PillarBackbone(config.fusion_channels, config.backbone)
+        self.heads = DetectionHeads(
+            self.backbone.out_channels, len(config.classes), config.head.width, config.head.layers, config.head.heading
+        )
+
+    def in_range(self, points: torch.Tensor) -> torch.Tensor:
+        """``[N]`` bool: the point lies inside the BEV grid and its z range."""
+        z0, z1 = self.config.grid.z_range
+        z = points[:, 2]
+        return self.bev.project(points[:, :3]).valid & (z >= z0) & (z < z1)
+
+    def forward(
+        self, points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, timer=NULL_TIMER
+    ) -> DetectorOutput:
+        """Runs the detector on a batch.
+
+        Args:
+            points: ``[N, 3 + F]`` x, y, z (metres, vehicle frame) and F sensor features.
+            point_batch: ``[N]`` int64 frame of each point in ``[0, batch_size)``.
+            batch_size: number of frames B.
+            timer: a :class:`pillar_od.profiling.StageTimer` for per-stage timing.
+        """
+        f = self.config.point_features
+        if points.dim() != 2 or points.shape[1] != 3 + f:
+            raise ValueError(f"points must be [N, {3 + f}] (x, y, z and {f} features), got {tuple(points.shape)}")
+        if point_batch.shape != (points.shape[0],):
+            raise ValueError(f"point_batch must be [{points.shape[0]}], got {tuple(point_batch.shape)}")
+        cl = self.channels_last
+
+        with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
+            points = points.float()
+            keep = self.in_range(points)
+            points, point_batch = points[keep], point_batch[keep]
+            xyz = points[:, :3]
+            projections = [view.project(xyz) for view in self.views]
+            bev = self.bev.project(xyz)
+            decorated = decorate(points, point_batch, batch_size, self.views, projections, self.config.decoration)
+
+        with timer.section("point_mlps"):
+            x = self.pointnet(decorated)
+            embeddings = [self.view_embeddings[view.name](x) for view in self.views]
+
+        gathered = []
+        for view, projection, embedding in zip(self.views, projections, embeddings):
+            with timer.section("scatter"):
+                pillar = projection.pillar_index(point_batch, view.grid)
+                canvas = scatter_to_canvas(embedding, pillar, batch_size, view.grid, cl)
+            with timer.section("view_cnns"):
+                features = self.view_nets[view.name](canvas)
+            with timer.section("gather"):
+                gathered.append(
+                    gather_from_canvas(features, projection.coords, point_batch, projection.valid, self.config.interpolation)
+                )
+
+        with timer.section("point_mlps"):
+            pointwise = self.pointwise(decorated)
+            fused = self.fusion(torch.cat(gathered + [pointwise], dim=1))
+        with timer.section("scatter"):
+            canvas = scatter_to_canvas(fused, bev.pillar_index(point_batch, self.bev.grid), batch_size, self.bev.grid, cl)
+        with timer.section("backbone"):
+            features = self.backbone(canvas)
+        with timer.section("heads"):
+            cls_logits, box_regression = self.heads(features)
+        return DetectorOutput(cls_logits=cls_logits, box_regression=box_regression, grid=self.output_grid)
