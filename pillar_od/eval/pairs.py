@@ -4,7 +4,8 @@ Evaluation only needs the overlap of pairs that can pass a threshold (IoU >= 0.7
 vehicle, IoU > 0.5 for a KITTI pedestrian, ...). :func:`overlapping_pairs` enumerates the pairs
 that share a group key (frame, and class where classes never match), discards those whose
 overlap provably stays below the threshold with a cheap bound (the intersection of the boxes'
-axis-aligned hulls), and computes the exact rotated overlap with
+axis-aligned hulls; a sort along x means most far-apart pairs are never even formed), and
+computes the exact rotated overlap with
 :func:`pillar_ext.box_iou_bev` / :func:`pillar_ext.box_iou_3d` only for the rest, in one
 vectorised call per chunk.
 
@@ -13,6 +14,7 @@ Boxes are ``(x, y, z, l, w, h, heading)`` with the geometric centre, as everywhe
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
@@ -31,49 +33,86 @@ BOX_KINDS = ("bev", "3d")
 MEASURES = ("iou", "cover_a")
 
 
-def iter_group_pairs(keys_a: np.ndarray, keys_b: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Yields chunks ``(ia, ib)`` of all index pairs with ``keys_a[ia] == keys_b[ib]``.
+def iter_candidate_pairs(
+    keys_a: np.ndarray,
+    low_a: np.ndarray,
+    high_a: np.ndarray,
+    keys_b: np.ndarray,
+    low_b: np.ndarray,
+    high_b: np.ndarray,
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Yields chunks ``(ia, ib)`` of index pairs with equal keys whose intervals may overlap.
 
     Args:
         keys_a: ``[N]`` int64 group key of each row of the first set.
-        keys_b: ``[M]`` int64 group key of each row of the second set.
+        low_a, high_a: ``[N]`` float64 extent of each row along one axis (low <= high).
+        keys_b, low_b, high_b: ``[M]``, the same for the second set.
 
-    The chunks together hold every such pair exactly once; a chunk holds about
-    ``_PAIRS_PER_CHUNK`` pairs (more only when a single group is larger).
+    Every pair with ``keys_a[ia] == keys_b[ib]`` and overlapping closed intervals is yielded
+    exactly once (a few non-overlapping ones may be too). The second set is sorted by
+    (key, low) once, so each row of the first set finds its candidates with two binary
+    searches instead of meeting every row of its group.
     """
-    order_a = np.argsort(keys_a, kind="stable")
-    order_b = np.argsort(keys_b, kind="stable")
-    sorted_a, sorted_b = keys_a[order_a], keys_b[order_b]
-    common = np.intersect1d(sorted_a, sorted_b)
-    if common.size == 0:
+    if keys_a.size == 0 or keys_b.size == 0:
         return
-    start_a = np.searchsorted(sorted_a, common, side="left")
-    count_a = np.searchsorted(sorted_a, common, side="right") - start_a
-    start_b = np.searchsorted(sorted_b, common, side="left")
-    count_b = np.searchsorted(sorted_b, common, side="right") - start_b
-    pairs = count_a * count_b
-    cumulative = np.cumsum(pairs)
-    first = 0
-    while first < common.size:
-        base = cumulative[first - 1] if first else 0
+    groups, rank_b = np.unique(keys_b, return_inverse=True)
+    rank_a = np.searchsorted(groups, keys_a)
+    rank_a = np.minimum(rank_a, groups.size - 1)
+    in_b = groups[rank_a] == keys_a
+    origin = min(low_a.min(), low_b.min())
+    widest_b = float((high_b - low_b).max())
+    span = max(high_a.max(), high_b.max()) - origin + widest_b + 1.0
+    # One sortable number per row: its group's rank, then its low end within the group.
+    position_b = rank_b * span + (low_b - origin)
+    order_b = np.argsort(position_b, kind="stable")
+    sorted_b = position_b[order_b]
+    slack = 1e-9 * span * groups.size + 1e-6
+    base_a = rank_a * span - origin
+    first = np.searchsorted(sorted_b, base_a + low_a - widest_b - slack, side="left")
+    stop = np.searchsorted(sorted_b, base_a + high_a + slack, side="right")
+    counts = np.where(in_b, np.maximum(stop - first, 0), 0)
+    cumulative = np.cumsum(counts)
+    row = 0
+    while row < keys_a.size:
+        base = cumulative[row - 1] if row else 0
         last = int(np.searchsorted(cumulative, base + _PAIRS_PER_CHUNK, side="right"))
-        last = max(last, first + 1)
-        groups = np.arange(first, last)
-        n_pairs = pairs[groups]
-        group_of_pair = np.repeat(groups, n_pairs)
-        offset = np.arange(int(n_pairs.sum())) - np.repeat(np.cumsum(n_pairs) - n_pairs, n_pairs)
-        per_b = count_b[group_of_pair]
-        ia = order_a[start_a[group_of_pair] + offset // per_b]
-        ib = order_b[start_b[group_of_pair] + offset % per_b]
-        yield ia, ib
-        first = last
+        last = max(last, row + 1)
+        rows = np.arange(row, last)
+        n = counts[rows]
+        ia = np.repeat(rows, n)
+        offset = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        ib = order_b[np.repeat(first[rows], n) + offset]
+        # The search slack may reach into a neighbouring group at extreme coordinates.
+        same = keys_b[ib] == keys_a[ia]
+        yield ia[same], ib[same]
+        row = last
 
 
-def _hull_half_extents(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Half sizes along x and y of the axis-aligned hull of rotated BEV rectangles."""
-    cos, sin = np.abs(np.cos(boxes[:, 6])), np.abs(np.sin(boxes[:, 6]))
-    half_l, half_w = boxes[:, 3] / 2, boxes[:, 4] / 2
-    return half_l * cos + half_w * sin, half_l * sin + half_w * cos
+@dataclass
+class _Hulls:
+    """Per box: its axis-aligned hull (centre, half sizes) and its area or volume."""
+
+    x: np.ndarray
+    y: np.ndarray
+    half_x: np.ndarray
+    half_y: np.ndarray
+    z: np.ndarray
+    half_z: np.ndarray
+    size: np.ndarray
+
+    @staticmethod
+    def of(boxes: np.ndarray, kind: str) -> "_Hulls":
+        cos, sin = np.abs(np.cos(boxes[:, 6])), np.abs(np.sin(boxes[:, 6]))
+        half_l, half_w = boxes[:, 3] / 2, boxes[:, 4] / 2
+        return _Hulls(
+            x=boxes[:, 0],
+            y=boxes[:, 1],
+            half_x=half_l * cos + half_w * sin,
+            half_y=half_l * sin + half_w * cos,
+            z=boxes[:, 2],
+            half_z=boxes[:, 5] / 2,
+            size=_sizes(boxes, kind),
+        )
 
 
 def _interval_overlap(center_a, half_a, center_b, half_b) -> np.ndarray:
@@ -88,14 +127,14 @@ def _sizes(boxes: np.ndarray, kind: str) -> np.ndarray:
     return size * boxes[:, 5] if kind == "3d" else size
 
 
-def _upper_bound(a: np.ndarray, b: np.ndarray, kind: str, measure: str) -> np.ndarray:
-    """An upper bound of the overlap of paired boxes ``a[i], b[i]`` (float64 ``[K, 7]``)."""
-    ex_a, ey_a = _hull_half_extents(a)
-    ex_b, ey_b = _hull_half_extents(b)
-    inter = _interval_overlap(a[:, 0], ex_a, b[:, 0], ex_b) * _interval_overlap(a[:, 1], ey_a, b[:, 1], ey_b)
+def _upper_bound(a: _Hulls, ia: np.ndarray, b: _Hulls, ib: np.ndarray, kind: str, measure: str) -> np.ndarray:
+    """An upper bound of the overlap of the pairs ``(ia, ib)``: the boxes' intersection lies
+    inside the intersection of their hulls and is no larger than the smaller box."""
+    inter = _interval_overlap(a.x[ia], a.half_x[ia], b.x[ib], b.half_x[ib])
+    inter *= _interval_overlap(a.y[ia], a.half_y[ia], b.y[ib], b.half_y[ib])
     if kind == "3d":
-        inter = inter * _interval_overlap(a[:, 2], a[:, 5] / 2, b[:, 2], b[:, 5] / 2)
-    size_a, size_b = _sizes(a, kind), _sizes(b, kind)
+        inter *= _interval_overlap(a.z[ia], a.half_z[ia], b.z[ib], b.half_z[ib])
+    size_a, size_b = a.size[ia], b.size[ib]
     inter = np.minimum(inter, np.minimum(size_a, size_b))
     with np.errstate(divide="ignore", invalid="ignore"):
         if measure == "iou":
@@ -158,9 +197,17 @@ def overlapping_pairs(
         exact overlaps, ordered by ``ia`` then ``ib``.
     """
     threshold = np.broadcast_to(np.asarray(min_overlap, dtype=np.float64), (boxes_a.shape[0],))
+    hull_a, hull_b = _Hulls.of(boxes_a, kind), _Hulls.of(boxes_b, kind)
     kept_a, kept_b = [], []
-    for ia, ib in iter_group_pairs(keys_a, keys_b):
-        bound = _upper_bound(boxes_a[ia], boxes_b[ib], kind, measure)
+    for ia, ib in iter_candidate_pairs(
+        keys_a,
+        hull_a.x - hull_a.half_x,
+        hull_a.x + hull_a.half_x,
+        keys_b,
+        hull_b.x - hull_b.half_x,
+        hull_b.x + hull_b.half_x,
+    ):
+        bound = _upper_bound(hull_a, ia, hull_b, ib, kind, measure)
         keep = bound >= threshold[ia] - _BOUND_SLACK
         kept_a.append(ia[keep])
         kept_b.append(ib[keep])

@@ -128,11 +128,13 @@ class WaymoResult:
         box_type: "3d" or "bev".
         metrics: ``{breakdown name: {"AP": float, "APH": float}}`` in the official order.
         curves: ``{breakdown name: PRCurve}``.
+        iou_thresholds: ``{type id: IoU threshold}`` used.
     """
 
     box_type: str
     metrics: dict[str, dict[str, float]]
     curves: dict[str, PRCurve] = field(repr=False)
+    iou_thresholds: dict[int, float] = field(default_factory=lambda: dict(IOU_THRESHOLDS))
 
     def __getitem__(self, name: str) -> dict[str, float]:
         return self.metrics[name]
@@ -440,4 +442,4 @@ def evaluate_waymo(
                     "AP": average_precision(curve.precision, curve.recall),
                     "APH": average_precision(curve.precision_ha, curve.recall),
                 }
-    return WaymoResult(box_type=box_type, metrics=metrics, curves=curves)
+    return WaymoResult(box_type=box_type, metrics=metrics, curves=curves, iou_thresholds=thresholds)
