@@ -184,6 +184,8 @@ class Predictions:
             self.no_label_zone = np.zeros(rows, dtype=bool)
         else:
             nlz = _to_numpy("predictions.no_label_zone", self.no_label_zone)
+            if nlz.size == 0:
+                nlz = nlz.astype(bool)
             if nlz.shape != (rows,) or nlz.dtype.kind not in "biu":
                 raise ValueError(
                     f"predictions.no_label_zone must be [{rows}] booleans, got shape {nlz.shape}, dtype {nlz.dtype}"
