@@ -80,7 +80,7 @@ def _check_rows(owner: str, **arrays) -> int:
 
 
 def _check_finite(owner: str, name: str, array: np.ndarray, rows: np.ndarray | None = None) -> None:
-    bad = ~np.isfinite(array.reshape(array.shape[0], -1)).all(axis=1)
+    bad = ~np.isfinite(array.reshape(array.shape[0], int(np.prod(array.shape[1:])))).all(axis=1)
     if rows is not None:
         bad &= rows
     if bad.any():
