@@ -200,10 +200,14 @@ def average_precision(precision: np.ndarray, recall: np.ndarray, recall_delta: f
     return float(f32(area))
 
 
+def _wrapped_heading(angle: np.ndarray) -> np.ndarray:
+    """Wrapped to [-pi, pi) and rounded to float32, as the official code stores it."""
+    return (np.remainder(angle + math.pi, 2 * math.pi) - math.pi).astype(np.float32).astype(np.float64)
+
+
 def _heading_accuracy(pred_heading: np.ndarray, gt_heading: np.ndarray) -> np.ndarray:
     """1 - |wrapped heading difference| / pi, in [0, 1]."""
-    wrap = lambda a: (np.remainder(a + math.pi, 2 * math.pi) - math.pi).astype(np.float32).astype(np.float64)
-    diff = np.abs(wrap(pred_heading) - wrap(gt_heading))
+    diff = np.abs(_wrapped_heading(pred_heading) - _wrapped_heading(gt_heading))
     diff = np.where(diff > math.pi, 2 * math.pi - diff, diff)
     return np.clip(1.0 - diff / math.pi, 0.0, 1.0)
 
@@ -328,7 +332,11 @@ def _curves_for_breakdown(
     m_pred = edges.pred[matches.edge]
     m_gt = edges.gt[matches.edge]
     m_shard = pred_shard[m_pred]
-    active = lambda weight=None: _per_cutoff(n_shards, n_cut, m_shard, matches.lo, matches.hi, weight)
+
+    def active(weight=None) -> np.ndarray:
+        """[S, C] sums of ``weight`` (default 1) over the matched pairs at each cutoff."""
+        return _per_cutoff(n_shards, n_cut, m_shard, matches.lo, matches.hi, weight)
+
     tp = np.rint(active()).astype(np.int64)
     fp = np.rint(present - active(counted[m_pred])).astype(np.int64)
     sum_ha = active(edges.heading_accuracy[matches.edge]).astype(np.float32)

@@ -286,7 +286,14 @@ def predictions_from_detections(
     for name, value in lists.items():
         if len(value) != n:
             raise ValueError(f"{name} must hold one entry per frame ({n} frame ids), got {len(value)}")
-    per_frame_boxes = [_to_numpy(f"boxes[{i}]", b).reshape(-1, 7) if np.size(b) else np.zeros((0, 7)) for i, b in enumerate(boxes)]
+    per_frame_boxes = []
+    for i, value in enumerate(boxes):
+        array = _to_numpy(f"boxes[{i}]", value)
+        if array.size == 0:
+            array = np.zeros((0, 7))
+        if array.ndim != 2 or array.shape[1] != 7:
+            raise ValueError(f"boxes[{i}] must have shape [K, 7] (x, y, z, l, w, h, heading), got {array.shape}")
+        per_frame_boxes.append(array)
     counts = [b.shape[0] for b in per_frame_boxes]
 
     def flat(name, values, dtype):
@@ -308,38 +315,34 @@ def predictions_from_detections(
 def read_waymo_csv(path: str | Path) -> dict[str, np.ndarray]:
     """Reads a Waymo-metric CSV file into a column dict (every column of :data:`CSV_COLUMNS`).
 
-    Raises ValueError naming the file when the header differs from the expected columns or a
-    value is not a number.
+    ``frame`` is read as strings, ``type``, ``num_points`` and ``difficulty`` as int64 when
+    they hold whole numbers, the rest as float64. Raises ValueError naming the file when the
+    header differs from the expected columns or a value is not a number.
     """
     path = Path(path)
     with path.open(newline="") as handle:
-        reader = csv.reader(handle)
-        header = next(reader, None)
-        if header is None:
-            raise ValueError(f"{path}: empty file, expected the header {','.join(CSV_COLUMNS)}")
-        header = [name.strip() for name in header]
-        if sorted(header) != sorted(CSV_COLUMNS):
-            missing = sorted(set(CSV_COLUMNS) - set(header))
-            unknown = sorted(set(header) - set(CSV_COLUMNS))
-            raise ValueError(
-                f"{path}: header must hold the columns {','.join(CSV_COLUMNS)}; "
-                f"missing {missing}, unknown {unknown}"
-            )
-        rows = [row for row in reader if row]
+        header = next(csv.reader(handle), None)
+    if header is None:
+        raise ValueError(f"{path}: empty file, expected the header {','.join(CSV_COLUMNS)}")
+    header = [name.strip() for name in header]
+    if sorted(header) != sorted(CSV_COLUMNS):
+        missing = sorted(set(CSV_COLUMNS) - set(header))
+        unknown = sorted(set(header) - set(CSV_COLUMNS))
+        raise ValueError(
+            f"{path}: header must hold the columns {','.join(CSV_COLUMNS)}; missing {missing}, unknown {unknown}"
+        )
     index = {name: i for i, name in enumerate(header)}
-    for number, row in enumerate(rows, start=2):
-        if len(row) != len(header):
-            raise ValueError(f"{path}:{number}: expected {len(header)} values, got {len(row)}")
-    table = np.array(rows, dtype=object).reshape(len(rows), len(header))
-    columns: dict[str, np.ndarray] = {"frame": table[:, index["frame"]].astype(str)}
-    for name in CSV_COLUMNS[1:]:
-        try:
-            columns[name] = table[:, index[name]].astype(np.float64)
-        except ValueError as exc:
-            raise ValueError(f"{path}: column {name!r} must hold numbers ({exc})") from exc
-    for name in ("type", "num_points", "difficulty"):
-        column = columns[name]
-        if np.isfinite(column).all() and (column == np.round(column)).all():
-            columns[name] = column.astype(np.int64)
+    numeric = [name for name in CSV_COLUMNS if name != "frame"]
+    read = lambda cols, dtype: np.loadtxt(path, delimiter=",", skiprows=1, usecols=cols, dtype=dtype, ndmin=2)
+    try:
+        values = read([index[name] for name in numeric], np.float64)
+        frames = read([index["frame"]], str)[:, 0]
+    except ValueError as exc:
+        raise ValueError(f"{path}: every column but 'frame' must hold numbers, one row per box ({exc})") from exc
+    columns: dict[str, np.ndarray] = {"frame": frames}
+    for i, name in enumerate(numeric):
+        column = values[:, i]
+        if name in ("type", "num_points", "difficulty") and np.isfinite(column).all() and (column == np.round(column)).all():
+            column = column.astype(np.int64)
+        columns[name] = column
     return columns
-

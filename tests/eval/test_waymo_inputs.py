@@ -75,6 +75,8 @@ def test_frames_and_detections_converters():
         predictions_from_detections(["a", "b"], [torch.zeros(2, 7), torch.zeros(1, 7)], [[0.5, 0.5], [0.5, 0.5]], [[1, 1], [1]])
     with pytest.raises(ValueError, match="one entry per frame"):
         predictions_from_detections(["a"], [torch.zeros(1, 7)], [], [[1]])
+    with pytest.raises(ValueError, match=r"boxes\[0\] must have shape \[K, 7\]"):
+        predictions_from_detections(["a"], [torch.zeros(2, 9)], [[0.5, 0.5]], [[1, 1]])
 
 
 def test_empty_inputs_give_zero_without_error():
@@ -186,5 +188,5 @@ def test_read_waymo_csv_round_trip_and_errors(tmp_path):
     with pytest.raises(ValueError, match=r"bad.csv: header .* missing \['heading'\], unknown \['yaw'\]"):
         read_waymo_csv(bad)
     bad.write_text(",".join(CSV_COLUMNS) + "\nf0,1,x,0,0,1,1,1,0,1,5,0\n")
-    with pytest.raises(ValueError, match="column 'cx' must hold numbers"):
+    with pytest.raises(ValueError, match="must hold numbers"):
         read_waymo_csv(bad)
