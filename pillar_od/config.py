@@ -25,6 +25,7 @@ import yaml
 
 from .configtools import ConfigError, apply_overrides, parse_assignment, read_yaml, to_dict
 from .data.frame import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
+from .data.synthetic import SyntheticConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -198,15 +199,16 @@ class BackboneConfig:
 class HeadConfig:
     """Classification and regression heads: ``layers`` 3x3 conv + BN + ReLU of ``width``.
 
-    ``heading``: ``"sincos"`` regresses (sin, cos) of the heading and decodes with atan2;
-    ``"direct"`` is the paper's SmoothL1 on the wrapped angle difference. Both keep the
-    direction (the released code's sin(difference) did not). The default was chosen by
-    measurement (docs/results.md).
+    ``heading`` (see :mod:`pillar_od.targets`): ``"direct"`` is the paper's SmoothL1 on the
+    wrapped angle difference; ``"sincos"`` regresses (sin, cos) and decodes with atan2;
+    ``"axis_sincos"`` adds (sin, cos) of the double angle, so the box axis is learnt before
+    the direction. All keep the direction (the released code's sin(difference) did not).
+    The default was chosen by measurement (docs/results.md).
     """
 
     width: int = 128
     layers: int = 4
-    heading: Literal["sincos", "direct"] = "sincos"
+    heading: Literal["direct", "sincos", "axis_sincos"] = "sincos"
 
     def validate(self):
         if self.width < 1 or self.layers < 0:
@@ -300,25 +302,30 @@ class DecodeConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Training augmentation (paper: y-mirror p = 0.5, rotation U[-pi/4, pi/4], 2 cm jitter)."""
+    """Training augmentation (paper: y-mirror p = 0.5, rotation U[-pi/4, pi/4], 2 cm jitter);
+    points and boxes move together (:mod:`pillar_od.data.augment`)."""
 
     mirror_y_prob: float = 0.5
-    rotation: tuple[float, float] = (-math.pi / 4, math.pi / 4)
-    scale: tuple[float, float] = (1.0, 1.0)
+    rotation_max: float = math.pi / 4  # radians; the angle is drawn from U[-max, max]
+    scale: tuple[float, float] = (1.0, 1.0)  # global scaling factor range (1, 1: off)
+    translation_std: tuple[float, float, float] = (0.0, 0.0, 0.0)  # metres
     point_jitter: float = 0.02  # metres, standard deviation
 
     def validate(self):
         if not 0.0 <= self.mirror_y_prob <= 1.0:
             raise ValueError(f"mirror_y_prob must lie in [0, 1], got {self.mirror_y_prob}")
-        if self.rotation[0] > self.rotation[1] or self.scale[0] > self.scale[1] or self.scale[0] <= 0:
-            raise ValueError("rotation and scale must be (low, high) with low <= high (scale > 0)")
-        if self.point_jitter < 0:
-            raise ValueError(f"point_jitter must be >= 0, got {self.point_jitter}")
+        if not 0.0 <= self.rotation_max <= math.pi:
+            raise ValueError(f"rotation_max must lie in [0, pi], got {self.rotation_max}")
+        if not 0.0 < self.scale[0] <= self.scale[1]:
+            raise ValueError(f"scale must be (low, high) with 0 < low <= high, got {list(self.scale)}")
+        if min(self.translation_std) < 0 or self.point_jitter < 0:
+            raise ValueError("translation_std and point_jitter must be >= 0")
 
 
 @dataclass(frozen=True)
 class DataConfig:
     dataset: Literal["synthetic"] = "synthetic"
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     train_split: str = "train"
     val_split: str = "val"
     augment: AugmentConfig = field(default_factory=AugmentConfig)

@@ -60,13 +60,29 @@ def cleanup_distributed() -> None:
         dist.destroy_process_group()
 
 
+class _AllReduceSum(torch.autograd.Function):
+    """Sum over processes whose gradient is the sum over processes of the gradients (each
+    process's loss depends on every process's contribution)."""
+
+    @staticmethod
+    def forward(ctx, value: torch.Tensor) -> torch.Tensor:
+        value = value.clone()
+        dist.all_reduce(value)
+        return value
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        grad = grad.clone()
+        dist.all_reduce(grad)
+        return grad
+
+
 class AllReduceBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm whose batch statistics cover every process (any backend, any device).
 
-    Per channel it all-reduces (sum x, sum x^2, count) through
-    ``torch.distributed.nn.functional.all_reduce``, whose backward all-reduces the
-    gradients, so the result and its gradient equal BatchNorm over the union of the
-    processes' batches. Outside training or without a process group it is plain BatchNorm.
+    Per channel it all-reduces (sum x, sum x^2, count) with a differentiable sum whose
+    backward all-reduces the gradients, so the result and its gradient equal BatchNorm over
+    the union of the processes' batches. Outside training or without a process group it is plain BatchNorm.
     """
 
     def _check_input_dim(self, input):
@@ -76,13 +92,11 @@ class AllReduceBatchNorm(nn.modules.batchnorm._BatchNorm):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
-
         c = x.shape[1]
         dims = [0] + list(range(2, x.dim()))
         xf = x.float()
         count = xf.new_tensor([x.numel() / c])
-        stats = all_reduce(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
+        stats = _AllReduceSum.apply(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
         total = stats[-1]
         mean = stats[:c] / total
         var = (stats[c : 2 * c] / total - mean * mean).clamp(min=0)

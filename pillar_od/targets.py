@@ -12,7 +12,13 @@ prior z_p, with d_p = sqrt(l_p^2 + w_p^2) the prior's BEV diagonal:
 
     dx = (x - x_c) / d_p      dy = (y - y_c) / d_p      dz = (z - z_p) / h_p
     dl = log(l / l_p)         dw = log(w / w_p)         dh = log(h / h_p)
-    heading: theta ("direct", compared as a wrapped difference) or (sin theta, cos theta)
+    heading, by ``HeadConfig.heading``:
+      "direct"       theta, compared as a wrapped difference (the paper's SmoothL1(theta_p - theta_g))
+      "sincos"       (sin theta, cos theta), decoded with atan2
+      "axis_sincos"  (sin 2 theta, cos 2 theta, sin theta, cos theta): the box axis from the
+                     double angle (the same for theta and theta + pi, so learnt even while
+                     the network cannot tell front from back), the direction from the single
+                     angle: of the two headings on the axis, the one closer to (cos, sin)
 
 Cells inside boxes with fewer than ``min_box_points`` LiDAR points are ignored (neither
 positive nor negative) by the classification loss: such boxes cannot be seen, and the
@@ -78,6 +84,8 @@ def encode_boxes(boxes: torch.Tensor, centers: torch.Tensor, priors: torch.Tenso
     theta = boxes[:, 6]
     if heading == "sincos":
         offsets += [torch.sin(theta), torch.cos(theta)]
+    elif heading == "axis_sincos":
+        offsets += [torch.sin(2 * theta), torch.cos(2 * theta), torch.sin(theta), torch.cos(theta)]
     else:
         offsets.append(theta)
     return torch.stack(offsets, dim=1)
@@ -95,6 +103,11 @@ def decode_boxes(reg: torch.Tensor, centers: torch.Tensor, priors: torch.Tensor,
     size = priors[:, :3] * torch.exp(reg[:, 3:6].clamp(-4.0, 4.0))
     if heading == "sincos":
         theta = torch.atan2(reg[:, 6], reg[:, 7])
+    elif heading == "axis_sincos":
+        axis = 0.5 * torch.atan2(reg[:, 6], reg[:, 7])
+        forward = torch.cos(axis) * reg[:, 9] + torch.sin(axis) * reg[:, 8]  # (cos, sin) . axis direction
+        theta = torch.where(forward >= 0, axis, axis + math.pi)
+        theta = torch.remainder(theta + math.pi, 2 * math.pi) - math.pi
     else:
         theta = torch.remainder(reg[:, 6] + math.pi, 2 * math.pi) - math.pi
     return torch.cat([x[:, None], y[:, None], z[:, None], size, theta[:, None]], dim=1)

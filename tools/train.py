@@ -60,6 +60,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", help="run directory (default: runs/<config name>)")
     parser.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     parser.add_argument("--max-minutes", type=float, help="stop training after this many minutes, with a checkpoint (train.max_minutes)")
+    parser.add_argument("--stop-at-step", type=int, help="stop after this step, with a checkpoint, as if interrupted (the schedule still counts train.steps)")
     return parser.parse_args(argv)
 
 
@@ -281,11 +282,13 @@ def main(argv=None) -> int:
             if tc.max_minutes is not None:
                 out_of_time = torch.tensor(float(time.monotonic() - started > tc.max_minutes * 60), device=device)
                 stop_early = bool(all_reduce_mean(out_of_time) > 0) and step < total_steps
+            if args.stop_at_step is not None and step >= args.stop_at_step and step < total_steps:
+                stop_early = True
             if step >= total_steps or stop_early:
                 break
     bar.close()
     elapsed = time.monotonic() - started
-    save("time budget reached" if stop_early else "end of training")
+    save("stopped early" if stop_early else "end of training")
     if main_process:
         print(f"trained to step {step} of {total_steps} in {elapsed / 60:.1f} min")
 

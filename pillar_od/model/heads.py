@@ -16,8 +16,9 @@ CLS_PRIOR = 0.01
 
 
 def regression_channels(heading: str) -> int:
-    """7 for (dx, dy, dz, dl, dw, dh, theta), 8 when the heading is (sin, cos)."""
-    return 8 if heading == "sincos" else 7
+    """6 box offsets (dx, dy, dz, dl, dw, dh) and the heading: 1 value ("direct"), 2
+    ("sincos") or 4 ("axis_sincos"); see :mod:`pillar_od.targets`."""
+    return 6 + {"direct": 1, "sincos": 2, "axis_sincos": 4}[heading]
 
 
 class ConvHead(nn.Sequential):

@@ -1,0 +1,30 @@
+"""Shared helpers of the model tests: presets shrunk to a CPU-test size."""
+
+from __future__ import annotations
+
+from pillar_od.config import load_config
+
+# Keeps every structural choice of a preset (views, strides, classes, heading, layer counts)
+# and shrinks grids and widths so a forward and backward pass take well under a second.
+TINY_MODEL = [
+    "model.grid.x_range=[-16, 16]",
+    "model.grid.y_range=[-16, 16]",
+    "model.grid.z_range=[-2, 4]",
+    "model.grid.shape=[32, 32]",
+    "model.cylindrical.azimuth_bins=64",
+    "model.cylindrical.z_bins=8",
+    "model.cylindrical.z_range=[-2, 4]",
+    "model.pointnet_channels=8",
+    "model.view_net.embed_channels=8",
+    "model.view_net.channels=8",
+    "model.view_net.upsample_channels=4",
+    "model.pointwise_channels=8",
+    "model.fusion_channels=8",
+    "model.backbone.channels=[8, 8, 16]",
+    "model.backbone.upsample_channels=[8, 8, 8]",
+    "model.head.width=8",
+]
+
+
+def tiny_config(preset: str | None = None, extra: list[str] = ()):
+    return load_config(preset, TINY_MODEL + list(extra))

@@ -1,0 +1,90 @@
+"""The whole network: shapes, memory format and finiteness for every preset, gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pillar_od.config import CONFIG_DIR
+from pillar_od.data.frame import collate
+from pillar_od.losses import detection_loss
+from pillar_od.model import PillarOD
+from pillar_od.model.heads import regression_channels
+from pillar_od.targets import assign_targets
+
+from .conftest import tiny_config
+from .scenes import make_frame
+
+PRESETS = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def batch_of_two(num_pedestrians=1):
+    return collate([make_frame(0, num_pedestrians=num_pedestrians), make_frame(1, num_pedestrians=num_pedestrians)])
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_gives_finite_maps_of_the_right_shape(preset):
+    cfg = tiny_config(preset)
+    model = PillarOD(cfg.model).to(memory_format=torch.channels_last)
+    batch = batch_of_two()
+    out = model(batch.points, batch.point_batch, batch.batch_size)
+    stride = cfg.model.output_stride
+    h, w = 32 // stride, 32 // stride
+    assert out.cls_logits.shape == (2, len(cfg.model.classes), h, w)
+    assert out.box_regression.shape == (2, regression_channels(cfg.model.head.heading), h, w)
+    assert out.grid.shape == (h, w) and out.grid.cell == (32 / w, 32 / h)
+    assert out.cls_logits.is_contiguous(memory_format=torch.channels_last)
+    assert torch.isfinite(out.cls_logits).all() and torch.isfinite(out.box_regression).all()
+
+
+@pytest.mark.parametrize("views", [["bev"], ["cyv"], [], ["cyv", "bev"]])
+def test_view_subsets_run(views):
+    cfg = tiny_config(None, [f"model.views={views}", "model.interpolation=nearest"])
+    model = PillarOD(cfg.model)
+    batch = batch_of_two()
+    out = model(batch.points, batch.point_batch, batch.batch_size)
+    assert torch.isfinite(out.cls_logits).all()
+
+
+@pytest.mark.parametrize("heading", ["direct", "sincos", "axis_sincos"])
+def test_backward_reaches_every_parameter(heading):
+    cfg = tiny_config(None, [f"model.head.heading={heading}"])
+    model = PillarOD(cfg.model)
+    batch = batch_of_two(num_pedestrians=0)
+    out = model(batch.points, batch.point_batch, batch.batch_size)
+    targets = assign_targets(batch.boxes, batch.labels, batch.num_points, batch.box_batch, 2, out.grid,
+                             cfg.model.classes, heading)
+    assert targets.num_positives > 0
+    detection_loss(out, targets, cfg.loss, heading).total.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    assert not missing, f"no gradient reaches {missing}"
+
+
+def test_points_outside_the_range_change_nothing():
+    cfg = tiny_config()
+    model = PillarOD(cfg.model).eval()
+    frame = make_frame(0)
+    far = torch.tensor([[100.0, 0.0, 0.0, 0.5, 0.5], [0.0, -40.0, 1.0, 0.1, 0.1], [1.0, 1.0, 9.0, 0.2, 0.2]])
+    zeros = torch.zeros(frame.points.shape[0], dtype=torch.int64)
+    with torch.no_grad():
+        a = model(frame.points, zeros, 1)
+        b = model(torch.cat([frame.points, far]), torch.zeros(frame.points.shape[0] + 3, dtype=torch.int64), 1)
+    torch.testing.assert_close(a.cls_logits, b.cls_logits)
+    torch.testing.assert_close(a.box_regression, b.box_regression)
+
+
+def test_frames_of_a_batch_do_not_see_each_other():
+    cfg = tiny_config()
+    model = PillarOD(cfg.model).eval()
+    f0, f1 = make_frame(0), make_frame(1)
+    with torch.no_grad():
+        alone = model(f0.points, torch.zeros(f0.points.shape[0], dtype=torch.int64), 1)
+        batch = collate([f0, f1])
+        together = model(batch.points, batch.point_batch, 2)
+    torch.testing.assert_close(together.cls_logits[:1], alone.cls_logits, atol=1e-5, rtol=1e-4)
+
+
+def test_wrong_point_width_is_a_clear_error():
+    model = PillarOD(tiny_config().model)
+    with pytest.raises(ValueError, match=r"points must be \[N, 5\]"):
+        model(torch.zeros(10, 4), torch.zeros(10, dtype=torch.int64), 1)

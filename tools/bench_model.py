@@ -1,0 +1,240 @@
+"""Benchmarks PillarOD models: inference latency and FPS, time per stage, training step time,
+peak memory, FLOPs per frame and the floor they imply.
+
+    python tools/bench_model.py --device cuda --json bench_model.json       # waymo_vehicle + waymo_pedestrian
+    python tools/bench_model.py --device cpu --preset synthetic_tiny --iters 2
+
+Inputs are frames of each preset's own dataset config (the Waymo presets use the Waymo-like
+synthetic sensor: about 180k points a frame), batch 1, rotated among ``--frames`` frames so
+that repeated runs do not measure the cache. For every preset:
+
+- inference (model + decoding + NMS) in float32 and in bf16 autocast, channels-last, eager
+  and with ``torch.compile`` of the dense networks (view CNNs, backbone, heads): median
+  latency (CUDA events on the GPU), frames per second, peak memory;
+- time per stage in eager float32 and bf16 (decoration, point MLPs, scatter, view CNNs,
+  gather, backbone, heads, NMS);
+- one training step (forward, targets, loss, backward, Adam) at ``--train-batch`` frames in
+  the preset's mixed precision: median time and peak memory (``max_memory_allocated``);
+- FLOPs per frame (``torch.utils.flop_counter``: convolutions and matrix products) and the
+  floor: FLOPs over the matrix rate measured here in the same dtype, and how far the
+  measured latency is from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import platform
+import statistics
+import time
+from datetime import date
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from pillar_od.config import load_config
+from pillar_od.data.build import build_dataset
+from pillar_od.data.frame import collate
+from pillar_od.decode import decode_output
+from pillar_od.evaluation import autocast_dtype
+from pillar_od.losses import detection_loss
+from pillar_od.model import PillarOD
+from pillar_od.profiling import StageTimer
+from pillar_od.targets import assign_targets
+
+DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def median_ms(fn, device: torch.device, n_inputs: int, warmup: int, iters: int) -> float:
+    """Median milliseconds of ``fn(k)``, ``k`` cycling over the inputs."""
+    for k in range(warmup):
+        fn(k % n_inputs)
+    sync(device)
+    times = []
+    for k in range(iters):
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn(k % n_inputs)
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end))
+        else:
+            t0 = time.perf_counter()
+            fn(k % n_inputs)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def peak_memory_mb(device: torch.device, fn) -> float | None:
+    if device.type != "cuda":
+        return None
+    sync(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    sync(device)
+    return torch.cuda.max_memory_allocated(device) / 2**20
+
+
+def matmul_tflops(device: torch.device, dtype: torch.dtype) -> float:
+    """Measured dense matrix-product rate (TFLOP/s) of ``dtype`` on ``device``."""
+    n = 8192 if device.type == "cuda" else 1024
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    ms = median_ms(lambda k: a @ b, device, 1, 3, 10)
+    return 2 * n**3 / (ms * 1e-3) / 1e12
+
+
+def compile_dense(model: PillarOD) -> PillarOD:
+    """A copy whose dense networks (view CNNs, backbone, heads) run through torch.compile;
+    the point side (data-dependent sizes, custom ops) stays eager."""
+    compiled = copy.deepcopy(model)
+    for name in list(compiled.view_nets.keys()):
+        compiled.view_nets[name] = torch.compile(compiled.view_nets[name])
+    compiled.backbone = torch.compile(compiled.backbone)
+    compiled.heads = torch.compile(compiled.heads)
+    return compiled
+
+
+def bench_preset(preset: str, args, device: torch.device) -> dict:
+    cfg = load_config(preset, args.set)
+    m = cfg.model
+    frames = [build_dataset(cfg.data, "val")[i] for i in range(args.frames)]
+    inputs = [(f.points.to(device), torch.zeros(f.points.shape[0], dtype=torch.int64, device=device)) for f in frames]
+    mean_points = statistics.mean(f.points.shape[0] for f in frames)
+    torch.manual_seed(0)
+    model = PillarOD(m).to(device, memory_format=torch.channels_last).eval()
+    result = {"preset": preset, "points_per_frame": mean_points, "inference": [], "stages": {}, "train": None}
+
+    def infer(net, dtype):
+        def run(k):
+            points, batch = inputs[k]
+            with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+                output = net(points, batch, 1)
+            decode_output(output, m.classes, m.head.heading, cfg.decode)
+        return run
+
+    # FLOPs of one forward pass (convolutions and matrix products).
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(*inputs[0], 1)
+    flops = counter.get_total_flops()
+    result["gflops_per_frame"] = flops / 1e9
+
+    variants = [(False, model)]
+    if args.compile:
+        variants.append((True, compile_dense(model)))
+    for compiled, net in variants:
+        for dtype_name in args.dtypes:
+            dtype = DTYPES[dtype_name]
+            run = infer(net, dtype)
+            ms = median_ms(run, device, len(inputs), args.warmup, args.iters)
+            rate = matmul_tflops(device, dtype or torch.float32)
+            floor_ms = flops / (rate * 1e12) * 1e3
+            result["inference"].append({
+                "dtype": dtype_name, "compiled": compiled, "latency_ms": ms, "fps": 1e3 / ms,
+                "peak_memory_mb": peak_memory_mb(device, lambda: run(0)),
+                "matmul_tflops": rate, "floor_ms": floor_ms, "x_floor": ms / floor_ms,
+            })
+
+    for dtype_name in args.dtypes:
+        dtype = DTYPES[dtype_name]
+        timer = StageTimer(device)
+
+        def staged(k):
+            points, batch = inputs[k]
+            with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+                output = model(points, batch, 1, timer=timer)
+            with timer.section("nms"):
+                decode_output(output, m.classes, m.head.heading, cfg.decode)
+
+        for k in range(args.warmup):
+            staged(k % len(inputs))
+        sync(device)
+        timer.reset()
+        for k in range(args.iters):
+            staged(k % len(inputs))
+        result["stages"][dtype_name] = {name: ms / args.iters for name, ms in timer.milliseconds().items()}
+
+    # One training step at --train-batch frames, in the preset's mixed precision.
+    train_model = PillarOD(m).to(device, memory_format=torch.channels_last).train()
+    optimizer = torch.optim.Adam(train_model.parameters(), lr=1e-4)
+    amp = autocast_dtype(cfg.train.amp, device)
+    scaler = torch.amp.GradScaler(device.type, enabled=amp == torch.float16)
+    batches = [collate([frames[(k + j) % len(frames)] for j in range(args.train_batch)]).to(device) for k in range(len(frames))]
+
+    def train_step(k):
+        batch = batches[k]
+        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
+            output = train_model(batch.points, batch.point_batch, batch.batch_size)
+        targets = assign_targets(batch.boxes, batch.labels, batch.num_points, batch.box_batch, batch.batch_size,
+                                 output.grid, m.classes, m.head.heading, cfg.loss.min_box_points)
+        loss = detection_loss(output, targets, cfg.loss, m.head.heading)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss.total).backward()
+        scaler.step(optimizer)
+        scaler.update()
+
+    step_ms = median_ms(train_step, device, len(batches), args.warmup, args.iters)
+    result["train"] = {
+        "batch": args.train_batch, "dtype": str(amp).replace("torch.", "") if amp else "fp32", "step_ms": step_ms,
+        "frames_per_s": args.train_batch * 1e3 / step_ms, "peak_memory_mb": peak_memory_mb(device, lambda: train_step(0)),
+    }
+    return result
+
+
+def print_report(results: list[dict], header: str) -> None:
+    print(header)
+    for r in results:
+        print(f"\n## {r['preset']}: {r['points_per_frame']:.0f} points/frame, {r['gflops_per_frame']:.1f} GFLOP/frame (forward)")
+        print(f"{'dtype':<6} {'compile':<8} {'latency ms':>11} {'FPS':>8} {'peak MB':>9} {'floor ms':>9} {'x floor':>8}")
+        for row in r["inference"]:
+            mem = f"{row['peak_memory_mb']:.0f}" if row["peak_memory_mb"] is not None else "-"
+            print(f"{row['dtype']:<6} {str(row['compiled']):<8} {row['latency_ms']:>11.2f} {row['fps']:>8.1f} {mem:>9} "
+                  f"{row['floor_ms']:>9.3f} {row['x_floor']:>8.1f}")
+        for dtype, stages in r["stages"].items():
+            print(f"stages ({dtype}, eager, ms): " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+        t = r["train"]
+        mem = f"{t['peak_memory_mb']:.0f} MB" if t["peak_memory_mb"] is not None else "-"
+        print(f"training step (batch {t['batch']}, {t['dtype']}): {t['step_ms']:.1f} ms, {t['frames_per_s']:.1f} frames/s, peak {mem}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--preset", nargs="+", default=["waymo_vehicle", "waymo_pedestrian"], help="presets to measure")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every preset")
+    parser.add_argument("--dtypes", nargs="+", choices=sorted(DTYPES), default=["fp32", "bf16"])
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None, help="also time torch.compile (default: on CUDA)")
+    parser.add_argument("--frames", type=int, default=3, help="distinct input frames to rotate among")
+    parser.add_argument("--iters", type=int, default=30, help="timed repetitions")
+    parser.add_argument("--warmup", type=int, default=None, help="untimed repetitions first (default: min(10, iters))")
+    parser.add_argument("--train-batch", type=int, default=2, help="frames per training step")
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    if args.compile is None:
+        args.compile = device.type == "cuda"
+    if args.warmup is None:
+        args.warmup = min(10, args.iters)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
+    header = f"# bench_model {date.today()} on {name}, torch {torch.__version__}"
+    import pillar_ext
+
+    header += f", ops: {pillar_ext.compiled_ops_status()}"
+    results = [bench_preset(p, args, device) for p in args.preset]
+    print_report(results, header)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"header": header, "device": name, "torch": torch.__version__, "results": results}, f, indent=1)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
