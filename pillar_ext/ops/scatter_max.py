@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from .. import _loader
 from .._loader import use_compiled
 from ..reference.scatter_max import scatter_max_reference
 from ._checks import FLOAT_DTYPES, INDEX_DTYPES, check_length, check_same_device, check_tensor, validating
@@ -38,11 +39,38 @@ def scatter_max(
     check_same_device(src=src, index=index)
     if not isinstance(num_segments, (int, torch.SymInt)) or num_segments < 0:
         raise ValueError(f"num_segments must be a non-negative int, got {num_segments!r}")
-    index = index.long()
     if check_index and validating() and index.numel() > 0:
         top = int(index.max())
         if top >= num_segments:
             raise ValueError(f"index must be < num_segments ({num_segments}), found {top}")
     if use_compiled("scatter_max", src.device):
+        # The kernels take int32 and int64 indices as they are.
         return torch.ops.pillar_ext.scatter_max(src, index, num_segments)
-    return scatter_max_reference(src, index, num_segments)
+    return scatter_max_reference(src, index.long(), num_segments)
+
+
+# Fake kernels (shapes for torch.compile and meta tensors) and autograd of the compiled ops.
+if _loader.LOADED:
+
+    @torch.library.register_fake("pillar_ext::scatter_max")
+    def _scatter_max_fake(src, index, num_segments):
+        shape = (num_segments, src.shape[1])
+        return src.new_empty(shape), src.new_empty(shape, dtype=torch.int64)
+
+    @torch.library.register_fake("pillar_ext::scatter_max_backward")
+    def _scatter_max_backward_fake(grad_out, argmax, index):
+        return grad_out.new_empty((index.shape[0], grad_out.shape[1]))
+
+    def _scatter_max_setup_context(ctx, inputs, output):
+        _, index, _ = inputs
+        _, argmax = output
+        ctx.save_for_backward(index, argmax)
+
+    def _scatter_max_backward(ctx, grad_out, grad_argmax):
+        index, argmax = ctx.saved_tensors
+        grad_src = torch.ops.pillar_ext.scatter_max_backward(grad_out, argmax, index)
+        return grad_src, None, None
+
+    torch.library.register_autograd(
+        "pillar_ext::scatter_max", _scatter_max_backward, setup_context=_scatter_max_setup_context
+    )

@@ -1,0 +1,171 @@
+// scatter_max on the CPU: per-segment, per-channel maximum with the winning row.
+//
+// Forward: a counting sort groups the rows by segment (CSR: segment s owns
+// order[start[s] .. start[s + 1]) with its rows in increasing order), then segments are
+// processed in parallel, each visiting its rows in increasing order. Every output row is
+// written by one thread, once; ties keep the earlier row, so the lowest index wins and the
+// result does not depend on the number of threads.
+//
+// Backward: a gather, parallel over rows: grad_src[i, c] = grad_out[s, c] where
+// argmax[s, c] == i (s = index[i]), else 0. No atomics, deterministic.
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "../scatter_max_args.h"
+
+namespace pillar_ext {
+namespace {
+
+// Rows per task of the parallel loops: enough work to amortise scheduling.
+constexpr int64_t kGrainElements = 1 << 15;
+
+int64_t grain_rows(int64_t channels) {
+  return std::max<int64_t>(1, kGrainElements / std::max<int64_t>(1, channels));
+}
+
+// start [S + 1] and order [valid rows]: the rows of segment s, increasing, are
+// order[start[s] .. start[s + 1]). Raises on an index >= num_segments.
+template <typename index_t>
+void group_rows_by_segment(const index_t* index, int64_t rows, int64_t segments,
+                           std::vector<int64_t>& start, std::vector<int64_t>& order) {
+  start.assign(segments + 1, 0);
+  for (int64_t i = 0; i < rows; ++i) {
+    const int64_t s = index[i];
+    if (s < 0) continue;  // skipped row
+    TORCH_CHECK(s < segments, "scatter_max: index must be < num_segments (", segments,
+                "), found ", s, " at row ", i);
+    ++start[s + 1];
+  }
+  for (int64_t s = 0; s < segments; ++s) start[s + 1] += start[s];
+  order.resize(start[segments]);
+  std::vector<int64_t> next(start.begin(), start.end() - 1);
+  for (int64_t i = 0; i < rows; ++i) {
+    const int64_t s = index[i];
+    if (s >= 0) order[next[s]++] = i;
+  }
+}
+
+// NaN test for every dtype (c10::Half and c10::BFloat16 compare through float).
+template <typename T>
+inline bool is_nan(T v) {
+  return v != v;
+}
+
+// The maximum of rows[0 .. count) of src into out[C], their winning rows into argmax[C].
+template <typename scalar_t>
+void segment_max(const scalar_t* src, int64_t channels, const int64_t* rows, int64_t count,
+                 scalar_t* out, int64_t* argmax) {
+  if (count == 0) {
+    for (int64_t c = 0; c < channels; ++c) {
+      out[c] = scalar_t(0);
+      argmax[c] = -1;
+    }
+    return;
+  }
+  const int64_t first = rows[0];
+  const scalar_t* row = src + first * channels;
+  for (int64_t c = 0; c < channels; ++c) {
+    out[c] = row[c];
+    argmax[c] = first;
+  }
+  for (int64_t k = 1; k < count; ++k) {
+    const int64_t r = rows[k];
+    row = src + r * channels;
+    for (int64_t c = 0; c < channels; ++c) {
+      const scalar_t v = row[c];
+      const scalar_t best = out[c];
+      // Strictly greater, or the first NaN (which then stays: nothing compares above it).
+      // Equal values keep the earlier, lower row.
+      const bool take = v > best || (is_nan(v) && !is_nan(best));
+      out[c] = take ? v : best;
+      argmax[c] = take ? r : argmax[c];
+    }
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor> scatter_max_cpu(const at::Tensor& src, const at::Tensor& index,
+                                                   int64_t num_segments) {
+  check_scatter_max_args(src, index, num_segments);
+  const int64_t rows = src.size(0);
+  const int64_t channels = src.size(1);
+
+  at::Tensor out = at::empty({num_segments, channels}, src.options());
+  at::Tensor argmax = at::empty({num_segments, channels}, src.options().dtype(at::kLong));
+  // Grouping also checks every index, so it runs even when the outputs are empty.
+  const at::Tensor idx = index.contiguous();
+  std::vector<int64_t> start, order;
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_cpu_group", [&] {
+    group_rows_by_segment(idx.data_ptr<index_t>(), rows, num_segments, start, order);
+  });
+  if (num_segments == 0 || channels == 0) return {out, argmax};
+
+  const at::Tensor src_c = src.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "scatter_max_cpu",
+                                  [&] {
+    const scalar_t* src_p = src_c.data_ptr<scalar_t>();
+    scalar_t* out_p = out.data_ptr<scalar_t>();
+    int64_t* arg_p = argmax.data_ptr<int64_t>();
+    at::parallel_for(0, num_segments, grain_rows(channels), [&](int64_t s0, int64_t s1) {
+      for (int64_t s = s0; s < s1; ++s) {
+        segment_max(src_p, channels, order.data() + start[s], start[s + 1] - start[s],
+                    out_p + s * channels, arg_p + s * channels);
+      }
+    });
+  });
+  return {out, argmax};
+}
+
+at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax,
+                                    const at::Tensor& index) {
+  check_scatter_max_backward_args(grad_out, argmax, index);
+  const int64_t rows = index.size(0);
+  const int64_t segments = grad_out.size(0);
+  const int64_t channels = grad_out.size(1);
+  at::Tensor grad_src = at::empty({rows, channels}, grad_out.options());
+  if (rows == 0 || channels == 0) return grad_src;
+
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor am = argmax.contiguous();
+  const at::Tensor idx = index.contiguous();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_backward_cpu_index", [&] {
+    const index_t* idx_p = idx.data_ptr<index_t>();
+    AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, go.scalar_type(),
+                                    "scatter_max_backward_cpu", [&] {
+      const scalar_t* go_p = go.data_ptr<scalar_t>();
+      const int64_t* am_p = am.data_ptr<int64_t>();
+      scalar_t* gs_p = grad_src.data_ptr<scalar_t>();
+      at::parallel_for(0, rows, grain_rows(channels), [&](int64_t i0, int64_t i1) {
+        for (int64_t i = i0; i < i1; ++i) {
+          const int64_t s = idx_p[i];
+          scalar_t* dst = gs_p + i * channels;
+          if (s < 0) {
+            for (int64_t c = 0; c < channels; ++c) dst[c] = scalar_t(0);
+            continue;
+          }
+          TORCH_CHECK(s < segments, "scatter_max_backward: index must be < num_segments (",
+                      segments, "), found ", s, " at row ", i);
+          const int64_t* won = am_p + s * channels;
+          const scalar_t* g = go_p + s * channels;
+          for (int64_t c = 0; c < channels; ++c) dst[c] = won[c] == i ? g[c] : scalar_t(0);
+        }
+      });
+    });
+  });
+  return grad_src;
+}
+
+}  // namespace
+}  // namespace pillar_ext
+
+TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
+  m.impl("scatter_max", &pillar_ext::scatter_max_cpu);
+  m.impl("scatter_max_backward", &pillar_ext::scatter_max_backward_cpu);
+}

@@ -1,0 +1,36 @@
+// Launch shapes shared by the CUDA kernels of pillar_ext.
+#pragma once
+
+#include <cuda_runtime.h>
+
+#include <algorithm>
+#include <cstdint>
+
+namespace pillar_ext {
+
+// A [rows, channels] launch: threadIdx.x walks the channels of a row (so a warp reads
+// consecutive channels), threadIdx.y picks the row; blocks stride over rows beyond the grid.
+struct RowLaunch {
+  dim3 grid;
+  dim3 block;
+};
+
+inline RowLaunch row_launch(int64_t rows, int64_t channels) {
+  constexpr int kThreads = 256;
+  constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // kernels loop over the rest
+  int tx = 1;
+  while (tx < 32 && tx < channels) tx *= 2;
+  const int ty = kThreads / tx;
+  const int64_t blocks = std::max<int64_t>(1, std::min<int64_t>((rows + ty - 1) / ty, kMaxBlocks));
+  return {dim3(static_cast<unsigned>(blocks)), dim3(tx, ty)};
+}
+
+// First row of this thread and the stride to its next, in 64 bits.
+__device__ __forceinline__ int64_t first_row() {
+  return static_cast<int64_t>(blockIdx.x) * blockDim.y + threadIdx.y;
+}
+__device__ __forceinline__ int64_t row_stride() {
+  return static_cast<int64_t>(gridDim.x) * blockDim.y;
+}
+
+}  // namespace pillar_ext
