@@ -134,12 +134,13 @@ at::Tensor bilinear_gather_backward_cuda(const at::Tensor& grad_out, const at::T
   const int64_t channels = grid_size[1];
   c10::cuda::CUDAGuard guard(grad_out.device());
   const auto format = channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
-  at::Tensor grad_grid = at::zeros(grid_size, grad_out.options().memory_format(format));
+  // (at::zeros would drop the memory format.)
+  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format).zero_();
   if (points == 0 || grad_grid.numel() == 0) return grad_grid;
 
   const bool half = grad_out.scalar_type() == at::kHalf || grad_out.scalar_type() == at::kBFloat16;
   at::Tensor acc =
-      half ? at::zeros(grid_size, grad_out.options().dtype(at::kFloat).memory_format(format))
+      half ? at::empty(grid_size, grad_out.options().dtype(at::kFloat), format).zero_()
            : grad_grid;
   const at::Tensor go = grad_out.contiguous();
   const at::Tensor xy = coords.contiguous();

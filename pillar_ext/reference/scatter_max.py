@@ -17,6 +17,9 @@ def scatter_max_reference(
     the argmax rows only, because ``out`` is gathered from ``src`` at ``argmax``.
     """
     n, c = src.shape
+    if n == 0:  # nothing to gather from: every segment is empty
+        out = src.new_zeros((num_segments, c))
+        return out, torch.full((num_segments, c), -1, dtype=torch.int64, device=src.device)
     index = index.long()
     valid = index >= 0
     seg = torch.where(valid, index, torch.full_like(index, num_segments))  # parking segment
