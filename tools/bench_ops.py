@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass
 from typing import Callable
 
 import torch
+import torch.nn.functional as F
 
 import pillar_ext
 
@@ -86,9 +87,139 @@ def copy_bandwidth_gbps(device: torch.device) -> float | None:
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
+@dataclass
+class PillarScene:
+    """Points of one LiDAR-like frame binned into a square BEV grid (see :func:`pillar_scene`)."""
+
+    feats: torch.Tensor  # [N, C] point features
+    index: torch.Tensor  # [N] int64 pillar of each point (row * side + column), -1 outside
+    coords: torch.Tensor  # [N, 2] float32 position in cell units, column first
+    side: int  # the grid is side x side cells
+
+
+def pillar_scene(device: torch.device, points: int, channels: int, side: int, dtype=torch.float32,
+                 seed: int = 0) -> PillarScene:
+    """LiDAR-like occupancy: about a tenth of the cells hold points (~25k of 512 x 512 at
+    Waymo scale), with a skewed number of points per pillar (dense near the sensor, sparse
+    far away), in scan order rather than grouped by pillar; 2% of the points fall outside
+    the grid (index -1)."""
+    gen = torch.Generator().manual_seed(seed)
+    cells = side * side
+    occupied = max(1, cells // 10)
+    pillars = torch.randperm(cells, generator=gen)[:occupied]
+    weight = torch.rand(occupied, generator=gen) ** 4 + 1e-3
+    pick = torch.multinomial(weight, points, replacement=True, generator=gen)
+    cell = pillars[pick]
+    coords = torch.stack([cell % side, cell // side], dim=1).float() + torch.rand(points, 2, generator=gen)
+    index = torch.where(torch.rand(points, generator=gen) < 0.02, torch.full_like(cell, -1), cell)
+    feats = torch.randn(points, channels, generator=gen).to(dtype)
+    return PillarScene(feats.to(device), index.to(device), coords.to(device), side)
+
+
+def peer_scatter_max(src: torch.Tensor, index: torch.Tensor, num_segments: int):
+    """What a user writes with torch alone: scatter_reduce "amax" for the values, then the
+    lowest row equal to the maximum for the argmax (skipped rows parked in an extra row)."""
+    n, c = src.shape
+    seg = torch.where(index >= 0, index, num_segments).unsqueeze(1).expand(n, c)
+    init = torch.full((num_segments + 1, c), float("-inf"), dtype=src.dtype, device=src.device)
+    out = init.scatter_reduce(0, seg, src, "amax", include_self=True)
+    with torch.no_grad():
+        rows = torch.arange(n, device=src.device).unsqueeze(1).expand(n, c)
+        hit = torch.where(src == out.gather(0, seg), rows, n)
+        argmax = torch.full((num_segments + 1, c), n, device=src.device).scatter_reduce(
+            0, seg, hit, "amin", include_self=True)
+        empty = argmax[:num_segments] == n
+    return out[:num_segments].masked_fill(empty, 0), argmax[:num_segments].masked_fill(empty, -1)
+
+
+def peer_gather(grid: torch.Tensor, coords: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """What a user writes with torch alone: normalise, grid_sample a 1 x N "image", and
+    transpose the result to [N, C]."""
+    _, c, h, w = grid.shape
+    norm = coords / coords.new_tensor([w, h]) * 2 - 1
+    sampled = F.grid_sample(grid, norm.view(1, 1, -1, 2).to(grid.dtype), mode=mode,
+                            padding_mode="zeros", align_corners=False)  # [1, C, 1, N]
+    return sampled.view(c, -1).t().contiguous()
+
+
 def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
-    """scatter_max and bilinear_gather (owned by the feature-ops work)."""
-    return []
+    """scatter_max and bilinear_gather (owned by the feature-ops work).
+
+    Waymo scale: 180,000 points, C = 128, one 512 x 512 grid (262,144 pillars). Each op
+    against the torch peer and against our pure-torch reference (the fallback). Ours skips
+    the wrapper's host read of the indices (check_index=False), as a model whose indices
+    come from its own binning would.
+    """
+    from pillar_ext.reference import bilinear_gather_reference, scatter_max_reference
+
+    channels = 128
+    points = max(1, round(180_000 * scale))
+    side = max(2, round(512 * scale ** 0.5))
+    cells = side * side
+    scenes = [pillar_scene(device, points, channels, side, seed=k) for k in range(sets)]
+    leaves = [s.feats.clone().requires_grad_() for s in scenes]
+    grids = [torch.randn(1, channels, side, side, device=device).contiguous(memory_format=torch.channels_last)
+             for _ in range(sets)]
+    grid_leaves = [g.clone().requires_grad_() for g in grids]
+    grads_pillar = [torch.randn(cells, channels, device=device) for _ in range(sets)]
+    grads_point = [torch.randn(points, channels, device=device) for _ in range(sets)]
+    zeros_index = torch.zeros(points, dtype=torch.long, device=device)
+    size = f"N={points:,} C={channels} {side}x{side}"
+
+    def ours_max(k):
+        return pillar_ext.scatter_max(scenes[k].feats, scenes[k].index, cells, check_index=False)
+
+    def ours_max_bwd(k):
+        out, _ = pillar_ext.scatter_max(leaves[k], scenes[k].index, cells, check_index=False)
+        return torch.autograd.grad(out, leaves[k], grads_pillar[k])
+
+    def peer_max_bwd(k):
+        out, _ = peer_scatter_max(leaves[k], scenes[k].index, cells)
+        return torch.autograd.grad(out, leaves[k], grads_pillar[k])
+
+    def ref_max_bwd(k):
+        out, _ = scatter_max_reference(leaves[k], scenes[k].index, cells)
+        return torch.autograd.grad(out, leaves[k], grads_pillar[k])
+
+    def ours_gather_bwd(k):
+        out = pillar_ext.bilinear_gather(grid_leaves[k], scenes[k].coords)
+        return torch.autograd.grad(out, grid_leaves[k], grads_point[k])
+
+    def peer_gather_bwd(k):
+        out = peer_gather(grid_leaves[k], scenes[k].coords)
+        return torch.autograd.grad(out, grid_leaves[k], grads_point[k])
+
+    def ref_gather_bwd(k):
+        out = bilinear_gather_reference(grid_leaves[k], scenes[k].coords, zeros_index)
+        return torch.autograd.grad(out, grid_leaves[k], grads_point[k])
+
+    f32, i64 = 4, 8
+    feats_b, index_b = points * channels * f32, points * i64
+    pillars_b = cells * channels * (f32 + i64)  # out and argmax
+    max_fwd_b = feats_b + index_b + pillars_b
+    max_bwd_b = pillars_b + index_b + feats_b  # grad_out and argmax read, grad_src written
+    grid_b, coords_b = cells * channels * f32, points * 2 * f32
+    gather_fwd_b = grid_b + coords_b + feats_b
+    gather_bwd_b = feats_b + coords_b + grid_b  # grad_out read, grad_grid written
+    peer_max = lambda k: peer_scatter_max(scenes[k].feats, scenes[k].index, cells)
+    ref_max = lambda k: scatter_max_reference(scenes[k].feats, scenes[k].index, cells)
+    ours_gather = lambda k: pillar_ext.bilinear_gather(grids[k], scenes[k].coords)
+    peer_gather_fwd = lambda k: peer_gather(grids[k], scenes[k].coords)
+    ref_gather = lambda k: bilinear_gather_reference(grids[k], scenes[k].coords, zeros_index)
+    peer_max_name = "scatter_reduce amax + argmax"
+    peer_gather_name = "grid_sample + transpose"
+    return [
+        Case("scatter_max fwd", size, ours_max, peer_max, peer_max_name, max_fwd_b),
+        Case("scatter_max fwd+bwd", size, ours_max_bwd, peer_max_bwd, peer_max_name, max_fwd_b + max_bwd_b),
+        Case("scatter_max fwd", size, ours_max, ref_max, "our reference", max_fwd_b),
+        Case("scatter_max fwd+bwd", size, ours_max_bwd, ref_max_bwd, "our reference", max_fwd_b + max_bwd_b),
+        Case("bilinear_gather fwd", size, ours_gather, peer_gather_fwd, peer_gather_name, gather_fwd_b),
+        Case("bilinear_gather fwd+bwd", size, ours_gather_bwd, peer_gather_bwd, peer_gather_name,
+             gather_fwd_b + gather_bwd_b),
+        Case("bilinear_gather fwd", size, ours_gather, ref_gather, "our reference", gather_fwd_b),
+        Case("bilinear_gather fwd+bwd", size, ours_gather_bwd, ref_gather_bwd, "our reference",
+             gather_fwd_b + gather_bwd_b),
+    ]
 
 
 def geometry_cases(device: torch.device, scale: float, sets: int) -> list[Case]:

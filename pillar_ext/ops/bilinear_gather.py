@@ -43,13 +43,19 @@ def bilinear_gather(
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     n = coords.shape[0]
-    if batch_index is None:
+    check_same_device(grid=grid, coords=coords)
+    if n > 0 and grid.shape[0] == 0:
+        raise ValueError(f"grid must have at least one frame to sample coords from, got shape {tuple(grid.shape)}")
+    given = batch_index is not None
+    if not given:
+        # All in frame 0, known valid: no check needs to read values back.
         batch_index = torch.zeros(n, dtype=torch.int64, device=coords.device)
     check_tensor("batch_index", batch_index, dims=1, dtypes=INDEX_DTYPES)
     check_length("batch_index", batch_index, n, "coords")
     check_same_device(grid=grid, coords=coords, batch_index=batch_index)
-    if validating() and n > 0 and grid.shape[0] > 0:
-        low, high = int(batch_index.min()), int(batch_index.max())
+    if given and validating() and n > 0:
+        # Both bounds in one read-back (on CUDA, one host synchronisation).
+        low, high = torch.stack(torch.aminmax(batch_index)).tolist()
         if low < 0 or high >= grid.shape[0]:
             raise ValueError(
                 f"batch_index must lie in [0, {grid.shape[0]}) (grid batch), found [{low}, {high}]"

@@ -303,6 +303,8 @@ XY = torch.ones(5, 2)
         (lambda: pillar_ext.bilinear_gather(GRID, XY, torch.zeros(4, dtype=torch.long)), "batch_index"),
         (lambda: pillar_ext.bilinear_gather(GRID, XY, torch.tensor([0, 1, 2, 0, 0])), "batch_index"),
         (lambda: pillar_ext.bilinear_gather(GRID, XY, torch.tensor([0, -1, 0, 0, 0])), "batch_index"),
+        (lambda: pillar_ext.bilinear_gather(torch.zeros(0, 3, 4, 4), XY), "grid"),
+        (lambda: pillar_ext.bilinear_gather(GRID, XY, torch.tensor([0, 1, 0, 0, 0], dtype=torch.int32) + 1), "batch_index"),
     ],
 )
 def test_bad_arguments_raise_value_error_naming_the_argument(call, match):
