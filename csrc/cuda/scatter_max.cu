@@ -185,6 +185,12 @@ __global__ void scatter_max_backward_kernel(const scalar_t* __restrict__ grad_ou
   }
 }
 
+// The dtypes of the one-pass path (a 32-bit order key fits beside the row).
+#define ONE_PASS_TYPES(...)                    \
+  AT_DISPATCH_CASE(at::kHalf, __VA_ARGS__)     \
+  AT_DISPATCH_CASE(at::kBFloat16, __VA_ARGS__) \
+  AT_DISPATCH_CASE(at::kFloat, __VA_ARGS__)
+
 dim3 flat_blocks(int64_t count, int threads) {
   return dim3(static_cast<unsigned>(
       std::max<int64_t>(1, std::min<int64_t>((count + threads - 1) / threads, int64_t(1) << 20))));
@@ -238,8 +244,8 @@ std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const
           idx_p, rows, num_segments, occ_p);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
-    AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "scatter_max_cuda",
-                                    [&] {
+    // float64 took the two-pass path above.
+    AT_DISPATCH_SWITCH(src.scalar_type(), "scatter_max_cuda", ONE_PASS_TYPES([&] {
       scalar_t* out_p = out.data_ptr<scalar_t>();
       init_keys_kernel<scalar_t><<<by_segment.grid, by_segment.block, 0, stream>>>(
           occ_p, num_segments, channels, keys, out_p);
@@ -251,7 +257,7 @@ std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const
       decode_keys_kernel<scalar_t><<<by_segment.grid, by_segment.block, 0, stream>>>(
           occ_p, num_segments, channels, keys, out_p);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
+    }));
   });
   return {out, argmax};
 }
