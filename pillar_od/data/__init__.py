@@ -1,5 +1,6 @@
 """Datasets, the frame containers they yield, batching and augmentation."""
 
+from .dataset import FrameDataset, Transform
 from .frame import (
     LEVEL_1,
     LEVEL_2,
@@ -25,5 +26,7 @@ __all__ = [
     "TYPE_VEHICLE",
     "Batch",
     "Frame",
+    "FrameDataset",
+    "Transform",
     "collate",
 ]

@@ -1,0 +1,344 @@
+"""Configuration of the synthetic LiDAR dataset: the sensor, the scene generator, the splits.
+
+Three frozen dataclasses, each validated on construction with errors that name the field:
+
+- :class:`SensorConfig`: a spinning LiDAR (beams, azimuth steps, range, mounting height, noise,
+  dropout), with presets ``waymo`` (Waymo top LiDAR-like), ``kitti`` (Velodyne HDL-64E-like)
+  and ``tiny`` (the fast CPU default).
+- :class:`SceneConfig`: the procedural street generator (extent, traffic, pedestrians,
+  distractors, ground shape), with presets ``urban`` and ``tiny``.
+- :class:`SyntheticConfig`: sensor + scene + split sizes + seed + cache directory; the object
+  that a detector's config embeds. ``SyntheticConfig()`` is the ``tiny`` preset.
+
+Every field that changes a generated frame enters :meth:`SyntheticConfig.cache_key`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+# Bump when the generator's output changes for the same configuration (invalidates caches).
+GENERATOR_VERSION = 1
+
+SPLITS = ("train", "val")
+
+
+def _check(condition: bool, owner: str, name: str, expected: str, value) -> None:
+    if not condition:
+        raise ValueError(f"{owner}.{name} must be {expected}, got {value!r}")
+
+
+def _check_range(owner: str, name: str, value, low: float, high: float, *, integer: bool = False):
+    kind = int if integer else (int, float)
+    ok = isinstance(value, kind) and not isinstance(value, bool) and low <= value <= high
+    if ok and not integer:
+        ok = math.isfinite(value)
+    what = "an integer" if integer else "a number"
+    _check(ok, owner, name, f"{what} in [{low}, {high}]", value)
+
+
+def _check_interval(owner: str, name: str, value, low: float, high: float, *, integer: bool = False):
+    """A ``(min, max)`` pair inside [low, high] with min <= max."""
+    kind = int if integer else (int, float)
+    ok = (
+        isinstance(value, tuple)
+        and len(value) == 2
+        and all(isinstance(v, kind) and not isinstance(v, bool) and low <= v <= high for v in value)
+        and value[0] <= value[1]
+    )
+    _check(ok, owner, name, f"a (min, max) tuple with {low} <= min <= max <= {high}", value)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """A spinning LiDAR at ``(0, 0, mount_height)`` in the vehicle frame (ground below it at z = 0).
+
+    Beams are spread uniformly in elevation between ``elevation_min_deg`` and
+    ``elevation_max_deg``; each beam fires ``azimuth_steps`` times per turn, uniformly over
+    [-pi, pi). A ray returns its nearest hit within [min_range, max_range] metres, moved along
+    the ray by Gaussian range noise (``range_noise_std`` metres, clipped at
+    ``range_noise_clip`` standard deviations), unless it drops out: at random with probability
+    ``dropout``, or because the return is too weak. The signal of a hit is
+    ``reflectivity * cos(incidence) * (reference_range / range)^2``; below
+    ``detection_threshold`` the return probability falls linearly to zero, so dark, grazing or
+    far surfaces return fewer points, as on a real sensor.
+    """
+
+    name: str = "waymo"
+    num_beams: int = 64
+    elevation_max_deg: float = 2.4
+    elevation_min_deg: float = -17.6
+    azimuth_steps: int = 2650
+    max_range: float = 75.0
+    min_range: float = 1.0
+    mount_height: float = 2.0
+    range_noise_std: float = 0.02
+    range_noise_clip: float = 3.0
+    dropout: float = 0.02
+    detection_threshold: float = 0.004
+    reference_range: float = 50.0
+
+    def __post_init__(self):
+        owner = "SensorConfig"
+        _check(isinstance(self.name, str) and bool(self.name), owner, "name", "a non-empty string", self.name)
+        _check_range(owner, "num_beams", self.num_beams, 1, 512, integer=True)
+        _check_range(owner, "azimuth_steps", self.azimuth_steps, 8, 20000, integer=True)
+        _check_range(owner, "elevation_max_deg", self.elevation_max_deg, -89.0, 89.0)
+        _check_range(owner, "elevation_min_deg", self.elevation_min_deg, -89.0, 89.0)
+        _check(
+            self.elevation_min_deg < self.elevation_max_deg,
+            owner,
+            "elevation_min_deg",
+            f"below elevation_max_deg ({self.elevation_max_deg})",
+            self.elevation_min_deg,
+        )
+        _check_range(owner, "max_range", self.max_range, 1.0, 500.0)
+        _check_range(owner, "min_range", self.min_range, 0.0, self.max_range)
+        _check_range(owner, "mount_height", self.mount_height, 0.3, 10.0)
+        _check_range(owner, "range_noise_std", self.range_noise_std, 0.0, 1.0)
+        _check_range(owner, "range_noise_clip", self.range_noise_clip, 0.0, 10.0)
+        _check_range(owner, "dropout", self.dropout, 0.0, 0.99)
+        _check_range(owner, "detection_threshold", self.detection_threshold, 0.0, 1.0)
+        _check_range(owner, "reference_range", self.reference_range, 1.0, 1000.0)
+
+    @property
+    def num_rays(self) -> int:
+        return self.num_beams * self.azimuth_steps
+
+    @classmethod
+    def waymo(cls) -> "SensorConfig":
+        """Waymo top LiDAR-like: 64 beams over +2.4..-17.6 deg, 2,650 steps, 75 m, 2 m high."""
+        return cls()
+
+    @classmethod
+    def kitti(cls) -> "SensorConfig":
+        """Velodyne HDL-64E-like (KITTI): 64 beams over +2..-24.8 deg, 0.08 deg steps, 120 m,
+        1.73 m high."""
+        return cls(
+            name="kitti",
+            elevation_max_deg=2.0,
+            elevation_min_deg=-24.8,
+            azimuth_steps=4500,
+            max_range=120.0,
+            mount_height=1.73,
+            dropout=0.03,
+            detection_threshold=0.006,
+        )
+
+    @classmethod
+    def tiny(cls) -> "SensorConfig":
+        """The CPU default: 32 beams over +2..-16 deg, 1,024 steps, 32 m (about 10k-25k points)."""
+        return cls(
+            name="tiny",
+            num_beams=32,
+            elevation_max_deg=2.0,
+            elevation_min_deg=-16.0,
+            azimuth_steps=1024,
+            max_range=32.0,
+        )
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """The procedural street-scene generator.
+
+    Scenes fill the square |x|, |y| <= ``half_extent`` metres around the sensor: a main road
+    that the ego vehicle drives along, up to ``max_cross_roads`` crossing roads, vehicles in
+    lanes and parked, pedestrians and cyclists on pavements and crossings, and distractors
+    (buildings, walls, poles, trees, bushes, street furniture). Ranges written ``(min, max)``
+    are sampled per frame (or per road), uniformly unless stated otherwise.
+
+    Densities are per 100 m of lane (``traffic_per_100m``), of kerb (``parked_per_100m``) and
+    of pavement (``pedestrians_per_100m``); a per-frame ``busyness`` drawn from ``busyness``
+    multiplies them all, so object counts vary from quiet to crowded streets.
+    """
+
+    name: str = "urban"
+    half_extent: float = 80.0
+    busyness: tuple[float, float] = (0.3, 1.6)
+    lanes_per_direction: tuple[int, int] = (1, 3)
+    lane_width: tuple[float, float] = (3.1, 3.7)
+    max_cross_roads: int = 2
+    traffic_per_100m: float = 2.6
+    parked_per_100m: float = 7.0
+    parking_lot_probability: float = 0.25
+    pedestrians_per_100m: float = 3.0
+    cyclists_per_100m: float = 0.3
+    vehicle_mix: tuple[float, float, float, float] = (0.72, 0.14, 0.08, 0.06)
+    building_probability: float = 0.7
+    trees_per_100m: float = 5.0
+    poles_per_100m: float = 3.0
+    clutter_per_100m: float = 3.0
+    ground_slope_max: float = 0.03
+    ground_bumps: int = 4
+    ground_bump_height: float = 0.8
+
+    def __post_init__(self):
+        owner = "SceneConfig"
+        _check(isinstance(self.name, str) and bool(self.name), owner, "name", "a non-empty string", self.name)
+        _check_range(owner, "half_extent", self.half_extent, 10.0, 300.0)
+        _check_interval(owner, "busyness", self.busyness, 0.0, 10.0)
+        _check_interval(owner, "lanes_per_direction", self.lanes_per_direction, 1, 4, integer=True)
+        _check_interval(owner, "lane_width", self.lane_width, 2.8, 4.5)
+        _check_range(owner, "max_cross_roads", self.max_cross_roads, 0, 3, integer=True)
+        for name in ("traffic_per_100m", "parked_per_100m", "pedestrians_per_100m", "cyclists_per_100m",
+                     "trees_per_100m", "poles_per_100m", "clutter_per_100m"):
+            _check_range(owner, name, getattr(self, name), 0.0, 50.0)
+        for name in ("parking_lot_probability", "building_probability"):
+            _check_range(owner, name, getattr(self, name), 0.0, 1.0)
+        mix = self.vehicle_mix
+        ok = (
+            isinstance(mix, tuple)
+            and len(mix) == 4
+            and all(isinstance(v, (int, float)) and v >= 0 for v in mix)
+            and sum(mix) > 0
+        )
+        _check(ok, owner, "vehicle_mix", "4 non-negative weights (car, van, truck, bus), not all 0", mix)
+        _check_range(owner, "ground_slope_max", self.ground_slope_max, 0.0, 0.08)
+        _check_range(owner, "ground_bumps", self.ground_bumps, 0, 8, integer=True)
+        _check_range(owner, "ground_bump_height", self.ground_bump_height, 0.0, 3.0)
+
+    @classmethod
+    def urban(cls) -> "SceneConfig":
+        """Full-size streets for the Waymo-like and KITTI-like sensors (about 5-60 vehicles and
+        0-40 pedestrians a frame)."""
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> "SceneConfig":
+        """Compact streets for the ``tiny`` sensor: |x|, |y| <= 34 m, dense traffic (about 8-25
+        vehicles in range), mostly cars, a few pedestrians and cyclists, fewer distractors."""
+        return cls(
+            name="tiny",
+            half_extent=34.0,
+            busyness=(0.7, 1.4),
+            lanes_per_direction=(1, 2),
+            max_cross_roads=1,
+            traffic_per_100m=5.0,
+            parked_per_100m=11.0,
+            parking_lot_probability=0.3,
+            pedestrians_per_100m=4.0,
+            cyclists_per_100m=0.6,
+            vehicle_mix=(0.82, 0.12, 0.04, 0.02),
+            building_probability=0.6,
+            trees_per_100m=3.0,
+            poles_per_100m=2.0,
+            clutter_per_100m=2.0,
+        )
+
+
+SENSOR_PRESETS = {"waymo": SensorConfig.waymo, "kitti": SensorConfig.kitti, "tiny": SensorConfig.tiny}
+SCENE_PRESETS = {"urban": SceneConfig.urban, "tiny": SceneConfig.tiny}
+# A dataset preset names a sensor preset and a scene preset.
+DATASET_PRESETS = {"waymo": ("waymo", "urban"), "kitti": ("kitti", "urban"), "tiny": ("tiny", "tiny")}
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """The synthetic dataset: sensor, scenes, split sizes, seed and optional disk cache.
+
+    Frame ``i`` of split ``s`` depends only on (``sensor``, ``scene``, ``seed``, ``s``, ``i``);
+    ``train_frames`` / ``val_frames`` only say how many frames each split has, and the val
+    split draws from another random stream, so it never repeats a train frame.
+    ``cache_dir`` (None: no cache) stores generated frames keyed by :meth:`cache_key`.
+    """
+
+    sensor: SensorConfig = field(default_factory=SensorConfig.tiny)
+    scene: SceneConfig = field(default_factory=SceneConfig.tiny)
+    train_frames: int = 2000
+    val_frames: int = 200
+    seed: int = 0
+    cache_dir: str | None = None
+
+    def __post_init__(self):
+        owner = "SyntheticConfig"
+        _check(isinstance(self.sensor, SensorConfig), owner, "sensor", "a SensorConfig", self.sensor)
+        _check(isinstance(self.scene, SceneConfig), owner, "scene", "a SceneConfig", self.scene)
+        _check_range(owner, "train_frames", self.train_frames, 0, 10**9, integer=True)
+        _check_range(owner, "val_frames", self.val_frames, 0, 10**9, integer=True)
+        _check_range(owner, "seed", self.seed, 0, 2**63 - 1, integer=True)
+        _check(
+            self.cache_dir is None or (isinstance(self.cache_dir, str) and bool(self.cache_dir)),
+            owner,
+            "cache_dir",
+            "None or a non-empty path string",
+            self.cache_dir,
+        )
+
+    def num_frames(self, split: str) -> int:
+        """The number of frames of ``split`` (``"train"`` or ``"val"``)."""
+        check_split(split)
+        return self.train_frames if split == "train" else self.val_frames
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "SyntheticConfig":
+        """A dataset preset (``"waymo"``, ``"kitti"``, ``"tiny"``) with fields replaced by
+        ``overrides`` (e.g. ``train_frames=100``, ``sensor=SensorConfig.tiny()``)."""
+        if name not in DATASET_PRESETS:
+            raise ValueError(f"unknown synthetic preset {name!r}; expected one of {sorted(DATASET_PRESETS)}")
+        sensor_name, scene_name = DATASET_PRESETS[name]
+        base = cls(sensor=SENSOR_PRESETS[sensor_name](), scene=SCENE_PRESETS[scene_name]())
+        return replace(base, **overrides) if overrides else base
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "SyntheticConfig":
+        """Builds a config from plain data (YAML): ``{"preset": "tiny", "seed": 3,
+        "sensor": {"azimuth_steps": 2048}, "scene": {"half_extent": 40.0}}``. ``sensor`` and
+        ``scene`` may also name a preset (``sensor: kitti``). Unknown keys raise ValueError."""
+        if not isinstance(values, dict):
+            raise ValueError(f"SyntheticConfig.from_dict needs a dict, got {type(values).__name__}")
+        values = dict(values)
+        config = cls.preset(values.pop("preset", "tiny"))
+        sensor = _nested(SensorConfig, SENSOR_PRESETS, values.pop("sensor", None), config.sensor, "sensor")
+        scene = _nested(SceneConfig, SCENE_PRESETS, values.pop("scene", None), config.scene, "scene")
+        known = {f.name for f in fields(cls)} - {"sensor", "scene"}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"SyntheticConfig has no field(s) {sorted(unknown)}; known: {sorted(known | {'preset', 'sensor', 'scene'})}")
+        return replace(config, sensor=sensor, scene=scene, **values)
+
+    def to_dict(self) -> dict:
+        """Plain data (for checkpoints and YAML); ``from_dict(to_dict())`` round-trips."""
+        return asdict(self)
+
+    def cache_key(self) -> str:
+        """A hex digest of everything that changes generated frames: the generator version,
+        every sensor and scene field and the seed (not the split sizes or the cache dir)."""
+        payload = {
+            "version": GENERATOR_VERSION,
+            "sensor": asdict(self.sensor),
+            "scene": asdict(self.scene),
+            "seed": self.seed,
+        }
+        text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _nested(cls, presets: dict, value, default, name: str):
+    if value is None:
+        return default
+    if isinstance(value, str):
+        if value not in presets:
+            raise ValueError(f"SyntheticConfig.{name}: unknown preset {value!r}; expected one of {sorted(presets)}")
+        return presets[value]()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        value = dict(value)
+        base = presets[value.pop("preset")]() if "preset" in value else default
+        known = {f.name for f in fields(cls)}
+        unknown = set(value) - known
+        if unknown:
+            raise ValueError(f"SyntheticConfig.{name} has no field(s) {sorted(unknown)}; known: {sorted(known)}")
+        # YAML gives lists where the dataclass holds tuples.
+        value = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+        return replace(base, **value)
+    raise ValueError(f"SyntheticConfig.{name} must be a preset name, a dict or a {cls.__name__}, got {type(value).__name__}")
+
+
+def check_split(split: str) -> None:
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
