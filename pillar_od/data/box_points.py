@@ -2,10 +2,11 @@
 be inside a box at all.
 
 A LiDAR frame has 10^5 points and most lie far from every labelled box. Space is cut into
-8 m bird's-eye tiles; each box is listed in the tiles its axis-aligned bounding square
+16 m bird's-eye tiles; each box is listed in the tiles its axis-aligned bounding square
 touches, and ``points_in_boxes`` runs once per tile, on the tile's points and the tile's boxes
-only. The result is exactly that of calling ``points_in_boxes`` on all points: a box can only
-contain points of the tiles it is listed in, and each tile's answer keeps the lowest index.
+only (and of those, only the points inside one of the boxes' bounding squares). The result is
+exactly that of calling ``points_in_boxes`` on all points: a box can only contain points of
+the tiles it is listed in, and each tile's answer keeps the lowest index.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import torch
 
 import pillar_ext
 
-_TILE = 8.0  # metres
+_TILE = 16.0  # metres
 _PAD = 0.05  # metres of slack around each bounding square (rounding of cos / sin)
 
 
@@ -61,17 +62,26 @@ def points_in_boxes_fast(points: torch.Tensor, boxes: torch.Tensor) -> torch.Ten
     sorted_tiles = tile[order]
     starts = np.searchsorted(sorted_tiles, np.fromiter(boxes_of_tile, dtype=np.int64))
     ends = np.searchsorted(sorted_tiles, np.fromiter(boxes_of_tile, dtype=np.int64), side="right")
-    order_t = torch.from_numpy(order).to(points.device)
-    for (t, ks), start, end in zip(boxes_of_tile.items(), starts, ends):
+    lo_x, hi_x, lo_y, hi_y = b[:, 0] - ex, b[:, 0] + ex, b[:, 1] - ey, b[:, 1] + ey
+    for ks, start, end in zip(boxes_of_tile.values(), starts, ends):
         if end == start:
             continue
-        rows = order_t[start:end]
+        rows = order[start:end]
+        # Only the tile's points inside one of its boxes' bounding squares.
+        px, py = xy[rows, 0], xy[rows, 1]
+        near = np.zeros(rows.shape[0], dtype=bool)
+        for k in ks:
+            near |= (px > lo_x[k]) & (px < hi_x[k]) & (py > lo_y[k]) & (py < hi_y[k])
+        rows = rows[near]
+        if rows.shape[0] == 0:
+            continue
+        rows_t = torch.from_numpy(rows).to(points.device)
         ks_t = torch.tensor(ks, dtype=torch.int64, device=points.device)
-        inside = pillar_ext.points_in_boxes(points[rows], boxes[ks_t])
+        inside = pillar_ext.points_in_boxes(points[rows_t], boxes[ks_t])
         hit = inside >= 0
         # A point lies in exactly one tile, so every (point, box) pair is decided once; the
         # lowest box index among the tile's boxes is the lowest overall.
-        result[rows[hit]] = ks_t[inside[hit]]
+        result[rows_t[hit]] = ks_t[inside[hit]]
     return result
 
 

@@ -130,13 +130,13 @@ class SensorConfig:
 
     @classmethod
     def tiny(cls) -> "SensorConfig":
-        """The CPU default: 32 beams over +2..-16 deg, 1,024 steps, 32 m (about 10k-25k points)."""
+        """The CPU default: 32 beams over +2..-16 deg, 896 steps, 32 m (about 20k points)."""
         return cls(
             name="tiny",
             num_beams=32,
             elevation_max_deg=2.0,
             elevation_min_deg=-16.0,
-            azimuth_steps=1024,
+            azimuth_steps=896,
             max_range=32.0,
         )
 
@@ -145,7 +145,8 @@ class SensorConfig:
 class SceneConfig:
     """The procedural street-scene generator.
 
-    Scenes fill the square |x|, |y| <= ``half_extent`` metres around the sensor: a main road
+    Scenes fill the square |x|, |y| <= ``half_extent`` metres around the sensor (labelled
+    objects stay within ``half_extent`` of it): a main road
     that the ego vehicle drives along, up to ``max_cross_roads`` crossing roads, vehicles in
     lanes and parked, pedestrians and cyclists on pavements and crossings, and distractors
     (buildings, walls, poles, trees, bushes, street furniture). Ranges written ``(min, max)``
@@ -158,12 +159,12 @@ class SceneConfig:
 
     name: str = "urban"
     half_extent: float = 80.0
-    busyness: tuple[float, float] = (0.3, 1.6)
+    busyness: tuple[float, float] = (0.3, 1.4)
     lanes_per_direction: tuple[int, int] = (1, 3)
     lane_width: tuple[float, float] = (3.1, 3.7)
     max_cross_roads: int = 2
     traffic_per_100m: float = 2.6
-    parked_per_100m: float = 7.0
+    parked_per_100m: float = 6.0
     parking_lot_probability: float = 0.25
     pedestrians_per_100m: float = 3.0
     cyclists_per_100m: float = 0.3
@@ -209,18 +210,19 @@ class SceneConfig:
 
     @classmethod
     def tiny(cls) -> "SceneConfig":
-        """Compact streets for the ``tiny`` sensor: |x|, |y| <= 34 m, dense traffic (about 8-25
-        vehicles in range), mostly cars, a few pedestrians and cyclists, fewer distractors."""
+        """Compact streets for the ``tiny`` sensor: objects within 34 m, dense traffic (about
+        8-25 vehicles with points), mostly cars, a few pedestrians and cyclists, fewer
+        distractors."""
         return cls(
             name="tiny",
             half_extent=34.0,
             busyness=(0.7, 1.4),
             lanes_per_direction=(1, 2),
             max_cross_roads=1,
-            traffic_per_100m=5.0,
-            parked_per_100m=11.0,
+            traffic_per_100m=4.5,
+            parked_per_100m=8.0,
             parking_lot_probability=0.3,
-            pedestrians_per_100m=4.0,
+            pedestrians_per_100m=3.0,
             cyclists_per_100m=0.6,
             vehicle_mix=(0.82, 0.12, 0.04, 0.02),
             building_probability=0.6,

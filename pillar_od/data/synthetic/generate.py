@@ -66,10 +66,9 @@ def scan_scene(scene: Scene, sensor: SensorConfig, rng: np.random.Generator) -> 
     reflectivity, material = surface_properties(hits, scene, pattern)
     returns = simulate_returns(hits, reflectivity, material, sensor, rng)
     ray = hits.ray[returns.index]
-    d = pattern.directions[ray]
     points = np.empty((ray.shape[0], 5), dtype=np.float32)
     for k in range(3):
-        points[:, k] = pattern.origin[k] + returns.range * d[:, k]
+        points[:, k] = pattern.origin[k] + returns.range * pattern.columns[k][ray]
     points[:, 3] = returns.intensity
     points[:, 4] = returns.elongation
     primitive = hits.primitive[returns.index]

@@ -50,9 +50,12 @@ class _Plan:
     def __init__(self, half_extent: float):
         self.half_extent = half_extent
         self.items: list[_Candidate] = []
+        self.unchecked: list[Callable[[SceneBuilder], object]] = []  # built without checks (kerbs)
 
     def inside(self, x: float, y: float) -> bool:
-        return abs(x) <= self.half_extent and abs(y) <= self.half_extent
+        """Labelled objects are kept within ``half_extent`` of the sensor (a disc: the square's
+        corners lie beyond any sensor range that the extent is made for)."""
+        return x * x + y * y <= self.half_extent * self.half_extent
 
     def add(self, group: int, x, y, heading, length, width, margin, build) -> None:
         x, y = float(x), float(y)
@@ -224,7 +227,7 @@ def _parked(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, rn
                 s += size[0] + _u(rng, 0.6, 2.5)
 
 
-def _parking_lot(plan: _Plan, road: Road, side: int, v0: float, lo: float, hi: float, config, busy, rng) -> None:
+def _parking_lot(plan: _Plan, road: Road, side: int, v0: float, lo: float, hi: float, busy: float, rng) -> None:
     """Rows of cars parked perpendicular to the road behind the pavement."""
     occupancy = min(0.95, max(0.1, _u(rng, 0.3, 0.9) * busy))
     rows = 1 + int(rng.random() * 2)
@@ -243,51 +246,67 @@ def _parking_lot(plan: _Plan, road: Road, side: int, v0: float, lo: float, hi: f
             s += spacing
 
 
-def _frontage(plan: _Plan, builder: SceneBuilder, road: Road, roads, config: SceneConfig, busy: float, rng) -> None:
-    """Buildings, walls, hedges, open ground or parking lots behind each pavement."""
+def _frontage(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, rng) -> None:
+    """Behind each pavement, segment after segment: a building (``building_probability``),
+    else a parking lot (``parking_lot_probability`` of the rest), a wall, a hedge or open
+    ground."""
     for side in (-1, 1):
         v0 = road.outer(side) + _u(rng, 0.0, 2.5)
         for lo, hi in _free_intervals(road, side * v0, roads, plan.half_extent, 1.0):
             s = lo
             while s < hi - 2.0:
-                u = rng.random()
                 length = min(hi - s, _u(rng, 8.0, 30.0))
-                if u < config.building_probability:
-                    depth = _u(rng, 8.0, 20.0)
-                    height = 3.5 + 21.0 * float(rng.random()) ** 2
-                    x, y = road.point(s + length / 2, side * (v0 + depth / 2))
-                    # The shop front is on the building's +y face: make it face the road.
-                    heading = road.heading + (0.0 if side < 0 else math.pi)
-                    style = int(rng.integers(0, 2**31))
-                    plan.add(GROUP_INFRA, x, y, heading, length, depth, 0.0,
-                             lambda b, a=(x, y, heading, length, depth, height, style): b.add_building(
-                                 *a[:6], rng=np.random.Generator(np.random.PCG64(a[6]))))
-                elif u < config.building_probability + (1 - config.building_probability) * 0.3:
-                    height = _u(rng, 0.8, 2.4)
-                    pieces = max(1, int(math.ceil(length / 8.0)))
-                    for k in range(pieces):
-                        x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.15))
-                        plan.add(GROUP_INFRA, x, y, road.heading, length / pieces, 0.3, 0.0,
-                                 lambda b, a=(x, y, road.heading, length / pieces, height): b.add_wall(*a))
-                elif u < config.building_probability + (1 - config.building_probability) * 0.55:
-                    pieces = max(1, int(length / 4.0))
-                    for k in range(pieces):
-                        x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.6))
-                        seed = int(rng.integers(0, 2**31))
-                        plan.add(GROUP_INFRA, x, y, road.heading, length / pieces, 1.2, 0.0,
-                                 lambda b, a=(x, y, road.heading, length / pieces, seed): b.add_bush(
-                                     *a[:4], rng=np.random.Generator(np.random.PCG64(a[4]))))
-                elif u < config.building_probability + (1 - config.building_probability) * 0.75 and hi - s > 15:
-                    length = min(hi - s, _u(rng, 15.0, 45.0))
-                    _parking_lot(plan, road, side, v0, s, s + length, config, busy, rng)
-                # otherwise: open ground
+                other = rng.random()  # picks what stands here if it is not a building
+                if rng.random() < config.building_probability:
+                    _building(plan, road, side, v0, s, length, rng)
+                elif other < config.parking_lot_probability:
+                    if hi - s > 15:
+                        length = min(hi - s, _u(rng, 15.0, 45.0))
+                        _parking_lot(plan, road, side, v0, s, s + length, busy, rng)
+                else:
+                    rest = (other - config.parking_lot_probability) / (1.0 - config.parking_lot_probability)
+                    if rest < 0.4:
+                        _wall(plan, road, side, v0, s, length, rng)
+                    elif rest < 0.7:
+                        _hedge(plan, road, side, v0, s, length, rng)
+                    # otherwise open ground
                 s += length + (_u(rng, 1.0, 6.0) if rng.random() < 0.4 else 0.0)
+
+
+def _building(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
+    depth = _u(rng, 8.0, 20.0)
+    height = 3.5 + 21.0 * float(rng.random()) ** 2  # mostly low, some towers
+    x, y = road.point(s + length / 2, side * (v0 + depth / 2))
+    # The shop front is on the building's +y face: make it face the road.
+    heading = road.heading + (0.0 if side < 0 else math.pi)
+    style = int(rng.integers(0, 2**31))
+    plan.add(GROUP_INFRA, x, y, heading, length, depth, 0.0,
+             lambda b, a=(x, y, heading, length, depth, height, style): b.add_building(
+                 *a[:6], rng=np.random.Generator(np.random.PCG64(a[6]))))
+
+
+def _wall(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
+    height = _u(rng, 0.8, 2.4)
+    pieces = max(1, int(math.ceil(length / 8.0)))  # short pieces follow the ground
+    for k in range(pieces):
+        x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.15))
+        plan.add(GROUP_INFRA, x, y, road.heading, length / pieces, 0.3, 0.0,
+                 lambda b, a=(x, y, road.heading, length / pieces, height): b.add_wall(*a))
+
+
+def _hedge(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
+    pieces = max(1, int(length / 4.0))
+    for k in range(pieces):
+        x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.6))
+        seed = int(rng.integers(0, 2**31))
+        plan.add(GROUP_INFRA, x, y, road.heading, length / pieces, 1.2, 0.0,
+                 lambda b, a=(x, y, road.heading, length / pieces, seed): b.add_bush(
+                     *a[:4], rng=np.random.Generator(np.random.PCG64(a[4]))))
 
 
 def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, rng) -> None:
     """Kerbs, trees, poles and furniture along each side; pedestrians on the pavement."""
     h = plan.half_extent
-    builder_calls = []
     for side in (-1, 1):
         kerb = road.kerb(side)
         for lo, hi in _free_intervals(road, side * kerb, roads, h, 0.5):
@@ -295,7 +314,7 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
             step = (hi - lo) / pieces
             for k in range(pieces):
                 x, y = road.point(lo + (k + 0.5) * step, side * (kerb + 0.075))
-                builder_calls.append(lambda b, a=(x, y, road.heading, step): b.add_kerb(*a))
+                plan.unchecked.append(lambda b, a=(x, y, road.heading, step): b.add_kerb(*a))
         for lo, hi in _free_intervals(road, side * (kerb + 0.7), roads, h, 1.0):
             length = hi - lo
             # Trees and poles near the kerb.
@@ -337,8 +356,6 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
                 for member in range(group):
                     x, y = road.point(s + member * _u(rng, 0.7, 1.2), v + _u(rng, -0.4, 0.4) * (member > 0))
                     _pedestrian(plan, x, y, heading + 0.1 * float(rng.standard_normal()), rng)
-    for call in builder_calls:
-        plan.add(-1, 0.0, 0.0, 0.0, 0.1, 0.1, 0.0, call)  # unchecked (kerbs)
 
 
 def _pedestrian(plan: _Plan, x: float, y: float, heading: float, rng) -> None:
@@ -390,14 +407,14 @@ def generate_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     plan = _Plan(h)
     plan.add(GROUP_EGO, 0.0, 0.0, 0.0, EGO_SIZE[0], EGO_SIZE[1], 0.3, None)
     for road in roads:
-        _frontage(plan, builder, road, roads, config, busy, rng)
+        _frontage(plan, road, roads, config, busy, rng)
         _pavement(plan, road, roads, config, busy, rng)
     for road in roads:
         _lane_traffic(plan, road, config, busy, rng)
         _parked(plan, road, roads, config, busy, rng)
         _crossings_and_cyclists(plan, road, config, busy, rng)
-    unchecked = [c for c in plan.items if c.group < 0]
-    plan.items = [c for c in plan.items if c.group >= 0]
-    for candidate in plan.resolve() + unchecked:
+    for candidate in plan.resolve():
         candidate.build(builder)
+    for build in plan.unchecked:
+        build(builder)
     return builder.build()

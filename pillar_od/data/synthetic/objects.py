@@ -75,11 +75,13 @@ def _paint(rng) -> float:
 
 
 def _add_parts(buffer: PrimitiveBuffer, base, heading: float, centers, halves, pitch=None, *, shape: int = BOX,
-               material: int = OPAQUE, reflectivity=0.3, density: float = 1.0, owner: int = -1) -> None:
+               material: int = OPAQUE, reflectivity=0.3, density: float = 1.0, owner: int = -1,
+               heading_sincos: tuple[float, float] | None = None) -> None:
     """Poses parts written in an object frame (origin ``base`` = ``(x, y, z)``, x along
     ``heading``): ``centers`` and ``halves`` are sequences of 3-tuples, ``pitch`` None or a
-    ``(sines, cosines)`` pair, ``reflectivity`` a scalar or one value per part."""
-    s, c = sincos_scalar(heading)
+    ``(sines, cosines)`` pair, ``reflectivity`` a scalar or one value per part;
+    ``heading_sincos`` spares recomputing ``sincos_scalar(heading)``."""
+    s, c = sincos_scalar(heading) if heading_sincos is None else heading_sincos
     bx, by, bz = base
     per_part = isinstance(reflectivity, (list, tuple))
     for k, ((px, py, pz), half) in enumerate(zip(centers, halves)):
@@ -165,10 +167,11 @@ def add_vehicle(buffer: PrimitiveBuffer, owner: int, kind: str, x: float, y: flo
         part(-hl, hl, hw, roof, top)
         wheels((hl - 2.6, -hl + 3.1), 0.5)
 
+    heading_sincos = sincos_scalar(heading)
     for material in sorted(set(materials)):
         sel = [k for k, mat in enumerate(materials) if mat == material]
         _add_parts(buffer, base, heading, [centers[k] for k in sel], [halves[k] for k in sel], material=material,
-                   reflectivity=[refl[k] for k in sel], owner=owner)
+                   reflectivity=[refl[k] for k in sel], owner=owner, heading_sincos=heading_sincos)
     return np.array([x, y, ground_z + height / 2, length, width, height, heading])
 
 
@@ -197,8 +200,10 @@ def add_pedestrian(buffer: PrimitiveBuffer, owner: int, x: float, y: float, grou
     cloth = _uniform(rng, 0.1, 0.5)
     centers = [(0.0, 0.0, top - head_h / 2), (0.0, 0.0, (hip - 0.04 + shoulder) / 2)]
     halves = [(0.1, 0.09, head_h / 2), (0.12, torso_w / 2, (shoulder - hip + 0.04) / 2)]
-    angles = (0.0, 0.0, swing, -swing, 0.7 * swing, -0.7 * swing)
-    sin, cos = zip(*(sincos_scalar(a) for a in angles))
+    (s_leg, c_leg), (s_arm, c_arm) = sincos_scalar(swing), sincos_scalar(0.7 * swing)
+    # Head, torso, legs and arms in opposition (sin is odd and cos even, exactly).
+    sin = (0.0, 0.0, s_leg, -s_leg, s_arm, -s_arm)
+    cos = (1.0, 1.0, c_leg, c_leg, c_arm, c_arm)
     for k, side in ((2, 1.0), (3, -1.0)):
         # The leg hangs from the hip along its local -z; pitching by a tips it to -x by sin(a).
         centers.append((-sin[k] * leg_len / 2, side * torso_w / 4, hip - cos[k] * leg_len / 2))

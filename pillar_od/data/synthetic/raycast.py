@@ -106,21 +106,31 @@ def angular_footprints(prims: Primitives, pattern: RayPattern, max_range: float)
 
 
 def _enumerate_pairs(selected: np.ndarray, footprints, steps: int):
-    """(ray, primitive) pairs of the ``selected`` primitives, primitive-major."""
+    """(ray, primitive) pairs of the ``selected`` primitives: for each primitive and each beam
+    of its footprint, a run of consecutive columns (a run crossing the azimuth seam is split
+    in two), expanded with one ragged ``arange``."""
     b0, nb, c0, nc = (f[selected] for f in footprints)
-    n = nb * nc
-    keep = n > 0
-    selected, b0, nb, c0, nc, n = (v[keep] for v in (selected, b0, nb, c0, nc, n))
-    total = int(n.sum())
-    if total == 0:
+    keep = (nb > 0) & (nc > 0)
+    selected, b0, nb, c0, nc = (v[keep] for v in (selected, b0, nb, c0, nc))
+    if selected.shape[0] == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    start = np.cumsum(n) - n
-    owner = np.repeat(np.arange(selected.shape[0]), n)
-    offset = np.arange(total, dtype=np.int64) - start[owner]
-    beam = b0[owner] + offset // nc[owner]
-    column = c0[owner] + offset % nc[owner]
-    column = np.where(column >= steps, column - steps, column)
-    return beam * steps + column, selected[owner]
+    # One run per (primitive, beam).
+    run_owner = np.repeat(np.arange(selected.shape[0]), nb)
+    run_beam = b0[run_owner] + (np.arange(run_owner.shape[0]) - np.repeat(np.cumsum(nb) - nb, nb))
+    run_c0, run_n = c0[run_owner], nc[run_owner]
+    # Split runs that cross the seam: [c0, steps) and [0, c0 + n - steps).
+    overflow = np.maximum(run_c0 + run_n - steps, 0)
+    wrapped = np.nonzero(overflow > 0)[0]
+    run_start = run_beam * steps + run_c0
+    run_len = run_n - overflow
+    if wrapped.shape[0]:
+        run_start = np.concatenate([run_start, run_beam[wrapped] * steps])
+        run_len = np.concatenate([run_len, overflow[wrapped]])
+        run_owner = np.concatenate([run_owner, run_owner[wrapped]])
+    total = int(run_len.sum())
+    first = np.cumsum(run_len) - run_len
+    ray = np.arange(total, dtype=np.int64) + np.repeat(run_start - first, run_len)
+    return ray, np.repeat(selected[run_owner], run_len)
 
 
 class _Frames:
@@ -245,14 +255,17 @@ def cast(scene: Scene, pattern: RayPattern, min_range: float, max_range: float, 
                 continue
             local_d = frames.directions(ps, valid[rows], pattern, upright)
             t = distance[rows]
-            q = np.stack([np.abs(frames.origin[k][ps] + t * local_d[k]) for k in range(3)])  # [3, Q]
-            half = np.stack([frames.half[k][ps] for k in range(3)])
-            face = np.argmax(q / half, axis=0)
-            columns = np.arange(face.shape[0])
-            cos[rows] = np.abs(np.stack(local_d)[face, columns])
-            margin = half - q
-            margin[face, columns] = np.inf
-            edge[rows] = np.maximum(margin.min(axis=0), 0.0)
+            # The face hit is the axis where the local hit point is relatively farthest out.
+            q = [np.abs(frames.origin[k][ps] + t * local_d[k]) for k in range(3)]
+            half = [frames.half[k][ps] for k in range(3)]
+            rel = [q[k] / half[k] for k in range(3)]
+            face = np.where(rel[0] >= rel[1], np.where(rel[0] >= rel[2], 0, 2), np.where(rel[1] >= rel[2], 1, 2))
+            cos[rows] = np.abs(np.choose(face, local_d))
+            margin = [half[k] - q[k] for k in range(3)]
+            # Distance to the nearest edge of the face: the smaller margin of the other two axes.
+            edge[rows] = np.maximum(np.choose(face, [np.minimum(margin[1], margin[2]),
+                                                     np.minimum(margin[0], margin[2]),
+                                                     np.minimum(margin[0], margin[1])]), 0.0)
         foliage_rows = on_prim[~box]
         cos[foliage_rows] = 0.3 + 0.7 * rng.random(foliage_rows.shape[0], dtype=np.float32)
         edge[foliage_rows] = 0.0

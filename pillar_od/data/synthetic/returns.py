@@ -58,7 +58,7 @@ def simulate_returns(hits: RayHits, reflectivity: np.ndarray, material: np.ndarr
     keep = np.nonzero(rng.random(n, dtype=np.float32) < p_return)[0]
     k = keep.shape[0]
     clip = sensor.range_noise_clip
-    noise = np.clip(rng.standard_normal(k), -clip, clip) * sensor.range_noise_std
+    noise = np.clip(rng.standard_normal(k, dtype=np.float32), -clip, clip) * np.float32(sensor.range_noise_std)
     rng_range = hits.distance[keep] + noise
     u = rng.random((2, k), dtype=np.float32)
     intensity = reflectivity[keep] * shading[keep] * (np.float32(0.95) + np.float32(0.1) * u[0])
@@ -80,10 +80,10 @@ def surface_properties(hits: RayHits, scene, pattern) -> tuple[np.ndarray, np.nd
     material = np.full(hits.ray.shape[0], OPAQUE, dtype=np.int8)
     ground = hits.primitive == GROUND
     if np.any(ground):
-        d = pattern.directions[hits.ray[ground]]
+        rays = hits.ray[ground]
         t = hits.distance[ground]
-        x = pattern.origin[0] + t * d[:, 0]
-        y = pattern.origin[1] + t * d[:, 1]
+        x = pattern.origin[0] + t * pattern.columns[0][rays]
+        y = pattern.origin[1] + t * pattern.columns[1][rays]
         refl[ground] = scene.ground_reflectivity(x, y)
     on_prim = ~ground
     if np.any(on_prim):

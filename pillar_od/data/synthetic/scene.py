@@ -124,7 +124,8 @@ def ground_reflectivity(roads: tuple[Road, ...], terrain: float, x: np.ndarray, 
                 paint |= (np.abs(av_l - np.float32(road.median / 2 + k * road.lane_width)) < 0.075) & dash
         paint |= np.abs(av_l - np.float32(max(road.median / 2, 0.1))) < 0.06  # centre line(s)
         for s_c in road.crosswalks:
-            paint |= (np.abs(s_l - np.float32(s_c)) < 2.0) & (np.remainder(v_l, np.float32(1.0)) < 0.5)
+            zebra = np.nonzero(np.abs(s_l - np.float32(s_c)) < 2.0)[0]
+            paint[zebra[np.remainder(v_l[zebra], np.float32(1.0)) < 0.5]] = True
         paints.append(idx[paint])
     for carriage in carriageways:
         refl[carriage] = ASPHALT

@@ -27,8 +27,9 @@ class RayPattern:
         azimuth: ``[A]`` float64 radians, ascending over [-pi, pi).
         azimuth_step: radians between columns.
         directions: ``[B * A, 3]`` float64 unit vectors, beam-major.
-        directions32: the same as float32 columns ``(x, y, z)`` (each ``[B * A]``), which the
-            ray caster reads.
+        columns: the same as contiguous float64 columns ``(x, y, z)`` (each ``[B * A]``),
+            cheaper to gather from than rows.
+        directions32: float32 columns, which the ray caster reads.
     """
 
     origin: np.ndarray
@@ -36,6 +37,7 @@ class RayPattern:
     azimuth: np.ndarray
     azimuth_step: float
     directions: np.ndarray
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray]
     directions32: tuple[np.ndarray, np.ndarray, np.ndarray]
 
     @property
@@ -69,8 +71,9 @@ def ray_pattern(sensor: SensorConfig) -> RayPattern:
     directions[..., 1] = cos_e[:, None] * sin_a[None, :]
     directions[..., 2] = sin_e[:, None]
     directions = directions.reshape(b * a, 3)
+    columns = tuple(np.ascontiguousarray(directions[:, k]) for k in range(3))
     directions32 = tuple(np.ascontiguousarray(directions[:, k], dtype=np.float32) for k in range(3))
     origin = np.array([0.0, 0.0, sensor.mount_height])
-    for array in (origin, elevation, azimuth, directions, *directions32):
+    for array in (origin, elevation, azimuth, directions, *columns, *directions32):
         array.flags.writeable = False
-    return RayPattern(origin, elevation, azimuth, step, directions, directions32)
+    return RayPattern(origin, elevation, azimuth, step, directions, columns, directions32)
