@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ...geometry import wrap_angle
 from ..box_points import count_points_in_boxes
 from ..frame import LEVEL_1, LEVEL_2, Frame
 from .config import SPLITS, SensorConfig, SyntheticConfig, check_split
@@ -78,10 +79,13 @@ def scan_scene(scene: Scene, sensor: SensorConfig, rng: np.random.Generator) -> 
 
 def frame_from_scan(scene: Scene, scan: Scan, frame_id: str, object_ids: np.ndarray | None = None,
                     meta: dict | None = None) -> Frame:
-    """The labelled :class:`Frame` of a scan: boxes, Waymo type ids, point counts (recounted
-    with ``points_in_boxes`` on the frame's own points) and difficulty."""
+    """The labelled :class:`Frame` of a scan: boxes (headings wrapped to [-pi, pi)), Waymo type
+    ids, point counts (recounted with ``points_in_boxes`` on the frame's own points) and
+    difficulty."""
     points = torch.from_numpy(scan.points)
-    boxes = torch.from_numpy(scene.boxes.astype(np.float32))
+    boxes = scene.boxes.copy()
+    boxes[:, 6] = wrap_angle(boxes[:, 6])
+    boxes = torch.from_numpy(boxes.astype(np.float32))
     num_points = count_points_in_boxes(points, boxes)
     difficulty = torch.where(num_points <= LEVEL_2_MAX_POINTS, LEVEL_2, LEVEL_1).to(torch.int64)
     ids = None if object_ids is None else torch.as_tensor(object_ids, dtype=torch.int64)

@@ -92,15 +92,24 @@ class Primitives:
 
     def contains(self, points: np.ndarray, shrink: float = 0.0) -> np.ndarray:
         """``[N]`` bool: the point lies strictly inside some solid primitive shrunk by ``shrink``
-        metres on every side (a test helper; dense N x P, use on modest sizes)."""
-        solid = np.nonzero(self.solid)[0]
-        inside = np.zeros(points.shape[0], dtype=bool)
-        for p in solid:
-            local = (points[:, :3] - self.center[p]) @ self.rotation[p]
+        metres on every side. Points are sorted by x once; each primitive tests only the points
+        within its bounding box (float64)."""
+        xyz = np.asarray(points, dtype=np.float64)[:, :3]
+        inside = np.zeros(xyz.shape[0], dtype=bool)
+        order = np.argsort(xyz[:, 0], kind="stable")
+        xs = xyz[order, 0]
+        corners = self.corners()
+        for p in np.nonzero(self.solid)[0]:
             half = self.half_size[p] - shrink
             if np.any(half <= 0):
                 continue
-            inside |= np.all(np.abs(local) < half, axis=1)
+            lo, hi = corners[p].min(axis=0), corners[p].max(axis=0)
+            rows = order[np.searchsorted(xs, lo[0]):np.searchsorted(xs, hi[0], side="right")]
+            q = xyz[rows]
+            near = np.all((q >= lo) & (q <= hi), axis=1)
+            rows, q = rows[near], q[near]
+            local = (q - self.center[p]) @ self.rotation[p]
+            inside[rows[np.all(np.abs(local) < half, axis=1)]] = True
         return inside
 
 
