@@ -41,7 +41,7 @@ class _Candidate:
     heading: float
     length: float  # footprint, inflated by the margin
     width: float
-    build: Callable[[SceneBuilder], object] | None
+    build: Callable[[SceneBuilder, np.random.Generator], object] | None  # adds the object
 
 
 class _Plan:
@@ -50,7 +50,7 @@ class _Plan:
     def __init__(self, half_extent: float):
         self.half_extent = half_extent
         self.items: list[_Candidate] = []
-        self.unchecked: list[Callable[[SceneBuilder], object]] = []  # built without checks (kerbs)
+        self.unchecked: list[Callable[[SceneBuilder, np.random.Generator], object]] = []  # kerbs: no checks
 
     def inside(self, x: float, y: float) -> bool:
         """Labelled objects are kept within ``half_extent`` of the sensor (a disc: the square's
@@ -171,18 +171,21 @@ def _make_roads(config: SceneConfig, rng) -> list[Road]:
 
 
 def _vehicle_kind(rng, mix, parked: bool) -> str:
-    weights = np.asarray(mix, dtype=np.float64)
+    weights = list(mix)
     if parked:  # fewer trucks and buses park at the kerb
-        weights = weights * np.array([1.0, 1.0, 0.3, 0.1])
-    cumulative = np.cumsum(weights / weights.sum())
-    return objects.VEHICLE_KINDS[int(np.searchsorted(cumulative, rng.random(), side="right").clip(0, 3))]
+        weights[2] *= 0.3
+        weights[3] *= 0.1
+    u = float(rng.random()) * sum(weights)
+    for kind, weight in zip(objects.VEHICLE_KINDS, weights):
+        if u < weight:
+            return kind
+        u -= weight
+    return objects.VEHICLE_KINDS[max(k for k, w in enumerate(weights) if w > 0)]
 
 
 def _vehicle(plan: _Plan, group: int, kind: str, x: float, y: float, heading: float, size, rng) -> None:
-    style_seed = int(rng.integers(0, 2**31))
     plan.add(group, x, y, heading, size[0], size[1], 0.15,
-             lambda b, a=(x, y, heading, kind, size, style_seed): b.add_vehicle(
-                 a[0], a[1], a[2], a[3], a[4], rng=np.random.Generator(np.random.PCG64(a[5]))))
+             lambda b, r, a=(x, y, heading, kind, size): b.add_vehicle(*a, rng=r))
 
 
 def _lane_traffic(plan: _Plan, road: Road, config: SceneConfig, busy: float, rng) -> None:
@@ -279,10 +282,8 @@ def _building(plan: _Plan, road: Road, side: int, v0: float, s: float, length: f
     x, y = road.point(s + length / 2, side * (v0 + depth / 2))
     # The shop front is on the building's +y face: make it face the road.
     heading = road.heading + (0.0 if side < 0 else math.pi)
-    style = int(rng.integers(0, 2**31))
     plan.add(GROUP_INFRA, x, y, heading, length, depth, 0.0,
-             lambda b, a=(x, y, heading, length, depth, height, style): b.add_building(
-                 *a[:6], rng=np.random.Generator(np.random.PCG64(a[6]))))
+             lambda b, r, a=(x, y, heading, length, depth, height): b.add_building(*a, rng=r))
 
 
 def _wall(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
@@ -291,17 +292,15 @@ def _wall(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float
     for k in range(pieces):
         x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.15))
         plan.add(GROUP_INFRA, x, y, road.heading, length / pieces, 0.3, 0.0,
-                 lambda b, a=(x, y, road.heading, length / pieces, height): b.add_wall(*a))
+                 lambda b, r, a=(x, y, road.heading, length / pieces, height): b.add_wall(*a))
 
 
 def _hedge(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
     pieces = max(1, int(length / 4.0))
     for k in range(pieces):
         x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.6))
-        seed = int(rng.integers(0, 2**31))
         plan.add(GROUP_INFRA, x, y, road.heading, length / pieces, 1.2, 0.0,
-                 lambda b, a=(x, y, road.heading, length / pieces, seed): b.add_bush(
-                     *a[:4], rng=np.random.Generator(np.random.PCG64(a[4]))))
+                 lambda b, r, a=(x, y, road.heading, length / pieces): b.add_bush(*a, rng=r))
 
 
 def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, rng) -> None:
@@ -314,7 +313,7 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
             step = (hi - lo) / pieces
             for k in range(pieces):
                 x, y = road.point(lo + (k + 0.5) * step, side * (kerb + 0.075))
-                plan.unchecked.append(lambda b, a=(x, y, road.heading, step): b.add_kerb(*a))
+                plan.unchecked.append(lambda b, r, a=(x, y, road.heading, step): b.add_kerb(*a))
         for lo, hi in _free_intervals(road, side * (kerb + 0.7), roads, h, 1.0):
             length = hi - lo
             # Trees and poles near the kerb.
@@ -323,9 +322,8 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
                 x, y = road.point(s, side * (kerb + _u(rng, 0.5, 1.0)))
                 if x * x + y * y < 64.0:  # a crown must not enclose the sensor
                     continue
-                seed = int(rng.integers(0, 2**31))
                 plan.add(GROUP_INFRA, x, y, 0.0, 0.45, 0.45, 0.05,
-                         lambda b, a=(x, y, seed): b.add_tree(a[0], a[1], rng=np.random.Generator(np.random.PCG64(a[2]))))
+                         lambda b, r, a=(x, y): b.add_tree(*a, rng=r))
             for _ in range(int(rng.poisson(config.poles_per_100m * length / 100.0))):
                 s = _u(rng, lo, hi)
                 x, y = road.point(s, side * (kerb + _u(rng, 0.3, 0.6)))
@@ -333,17 +331,15 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
                 height = _u(rng, 6.0, 9.0) if light else _u(rng, 2.6, 4.0)
                 arm = road.heading - side * math.pi / 2 if light else None
                 sign = (not light) or rng.random() < 0.2
-                seed = int(rng.integers(0, 2**31))
                 plan.add(GROUP_INFRA, x, y, 0.0, 0.3, 0.3, 0.05,
-                         lambda b, a=(x, y, height, arm, sign, seed): b.add_pole(
-                             *a[:5], rng=np.random.Generator(np.random.PCG64(a[5]))))
+                         lambda b, r, a=(x, y, height, arm, sign): b.add_pole(*a, rng=r))
             for _ in range(int(rng.poisson(config.clutter_per_100m * length / 100.0))):
                 s = _u(rng, lo, hi)
                 kind, size = objects.sample_clutter(rng)
                 x, y = road.point(s, side * (kerb + _u(rng, 0.4, max(0.5, road.pavement - 0.5))))
                 heading = road.heading + (math.pi / 2 if rng.random() < 0.2 else 0.0)
                 plan.add(GROUP_INFRA, x, y, heading, size[0], size[1], 0.05,
-                         lambda b, a=(kind, x, y, heading, size): b.add_clutter(*a))
+                         lambda b, r, a=(kind, x, y, heading, size): b.add_clutter(*a))
         # Pedestrians on the pavement (not on other roads' carriageways).
         for lo, hi in _free_intervals(road, side * (kerb + road.pavement / 2), roads, h, -max(road.pavement, 0.5)):
             count = int(rng.poisson(config.pedestrians_per_100m * busy * (hi - lo) / 100.0))
@@ -362,10 +358,8 @@ def _pedestrian(plan: _Plan, x: float, y: float, heading: float, rng) -> None:
     walking = rng.random() < 0.8
     size = objects.sample_pedestrian_size(rng, walking)
     gait = _u(rng, 0.3, 1.0) * (1.0 if rng.random() < 0.5 else -1.0) if walking else 0.0
-    seed = int(rng.integers(0, 2**31))
     plan.add(GROUP_PEDESTRIAN, x, y, heading, size[0], size[1], 0.05,
-             lambda b, a=(x, y, heading, size, gait, seed): b.add_pedestrian(
-                 *a[:5], rng=np.random.Generator(np.random.PCG64(a[5]))))
+             lambda b, r, a=(x, y, heading, size, gait): b.add_pedestrian(*a, rng=r))
 
 
 def _crossings_and_cyclists(plan: _Plan, road: Road, config: SceneConfig, busy: float, rng) -> None:
@@ -391,10 +385,8 @@ def _crossings_and_cyclists(plan: _Plan, road: Road, config: SceneConfig, busy: 
         heading = road.heading + (0.0 if side < 0 else math.pi) + 0.05 * float(rng.standard_normal())
         size = objects.sample_cyclist_size(rng)
         x, y = road.point(s, v)
-        seed = int(rng.integers(0, 2**31))
         plan.add(GROUP_CYCLIST, x, y, heading, size[0], size[1], 0.1,
-                 lambda b, a=(x, y, heading, size, seed): b.add_cyclist(
-                     *a[:4], rng=np.random.Generator(np.random.PCG64(a[4]))))
+                 lambda b, r, a=(x, y, heading, size): b.add_cyclist(*a, rng=r))
 
 
 def generate_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
@@ -413,8 +405,9 @@ def generate_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
         _lane_traffic(plan, road, config, busy, rng)
         _parked(plan, road, roads, config, busy, rng)
         _crossings_and_cyclists(plan, road, config, busy, rng)
+    # Styles (paint, proportions, gait) are drawn while building, in placement order.
     for candidate in plan.resolve():
-        candidate.build(builder)
+        candidate.build(builder, rng)
     for build in plan.unchecked:
-        build(builder)
+        build(builder, rng)
     return builder.build()
