@@ -47,9 +47,10 @@ def rectangles_overlap(center: np.ndarray, half: np.ndarray, heading: np.ndarray
 def candidate_pairs(center: np.ndarray, half: np.ndarray, check: np.ndarray) -> np.ndarray:
     """``[Q, 2]`` index pairs ``i < j`` whose bounding circles intersect and where ``check[i, j]``
     (a ``[K, K]`` bool matrix saying which kinds of footprints must not overlap)."""
-    radius = np.sqrt(np.sum(half * half, axis=1))
-    d = center[:, None, :] - center[None, :, :]
-    near = np.sum(d * d, axis=-1) < np.square(radius[:, None] + radius[None, :])
+    radius = np.sqrt(half[:, 0] * half[:, 0] + half[:, 1] * half[:, 1])
+    dx = center[:, None, 0] - center[None, :, 0]
+    dy = center[:, None, 1] - center[None, :, 1]
+    near = dx * dx + dy * dy < np.square(radius[:, None] + radius[None, :])
     near &= check
     i, j = np.nonzero(np.triu(near, k=1))
     return np.stack([i, j], axis=1)

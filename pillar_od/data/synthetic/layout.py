@@ -106,8 +106,10 @@ def _free_intervals(road: Road, v: float, roads: list[Road], half_extent: float,
         if other is road:
             continue
         width = max(other.outer(-1), other.outer(1)) + clearance
-        c0 = float((base - np.asarray(other.origin)) @ other.normal)
-        c1 = float(road.direction @ other.normal)
+        # Offset of the line from the other road's centre line, and its rate along s (explicit
+        # products: a BLAS dot may fuse them differently on other machines).
+        c0 = float((base[0] - other.origin[0]) * other.normal[0] + (base[1] - other.origin[1]) * other.normal[1])
+        c1 = float(road.direction[0] * other.normal[0] + road.direction[1] * other.normal[1])
         if abs(c1) < 1e-6:
             if abs(c0) < width:
                 return []

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .portable_math import sincos_scalar
-from .primitives import BOX, ELLIPSOID, FOLIAGE, GLASS, OPAQUE, RETRO, PrimitiveBuffer
+from .primitives import BOX, ELLIPSOID, GLASS, OPAQUE, RETRO, SPARSE, PrimitiveBuffer
 
 # Parts stay this far (metres) inside the label box's sides and top, so that surface returns,
 # moved by range noise, still fall inside the box.
@@ -220,8 +220,8 @@ def add_pedestrian(buffer: PrimitiveBuffer, owner: int, x: float, y: float, grou
 
 def add_cyclist(buffer: PrimitiveBuffer, owner: int, x: float, y: float, ground_z: float, heading: float,
                 size, rng=None) -> np.ndarray:
-    """Appends a cyclist: a bicycle (two thin wheels, a frame, a handlebar) and a rider (a
-    forward-leaning torso, head, legs to the pedals, arms to the bar). Returns the label box."""
+    """Appends a cyclist: a bicycle (two sparse spoked wheels, a frame, a handlebar) and a rider
+    (a forward-leaning torso, head, legs to the pedals, arms to the bar). Returns the label box."""
     length, width, height = (float(v) for v in size)
     if not (1.2 <= length <= 2.5 and 0.4 <= width <= 1.2 and 1.2 <= height <= 2.2):
         raise ValueError(f"cyclist size must be about 1.2-2.5 x 0.4-1.2 x 1.2-2.2 m, got {size}")
@@ -233,11 +233,15 @@ def add_cyclist(buffer: PrimitiveBuffer, owner: int, x: float, y: float, ground_
     base = (x, y, ground_z + height / 2)
     paint, cloth = _uniform(rng, 0.1, 0.5), _uniform(rng, 0.1, 0.5)
     bar_half = min(0.3, width / 2 - m)
-    centers = [(hub, 0.0, bottom + radius), (-hub, 0.0, bottom + radius),
-               (0.0, 0.0, bottom + radius + 0.2), (hub - 0.08, 0.0, bottom + 1.0)]
-    halves = [(radius, 0.025, radius), (radius, 0.025, radius), (hub, 0.025, 0.13), (0.03, bar_half, 0.03)]
-    pitch_sin, pitch_cos = [0.0] * 4, [1.0] * 4
-    refl = [0.06, 0.06, paint, paint]
+    heading_sincos = sincos_scalar(heading)
+    # Spoked wheels: thin sparse discs (a tyre and a few spokes return, most rays pass).
+    _add_parts(buffer, base, heading, [(hub, 0.0, bottom + radius), (-hub, 0.0, bottom + radius)],
+               [(radius, 0.03, radius)] * 2, shape=ELLIPSOID, material=SPARSE, reflectivity=0.1, density=0.35,
+               owner=owner, heading_sincos=heading_sincos)
+    centers = [(0.0, 0.0, bottom + radius + 0.2), (hub - 0.08, 0.0, bottom + 1.0)]
+    halves = [(hub, 0.025, 0.13), (0.03, bar_half, 0.03)]
+    pitch_sin, pitch_cos = [0.0] * 2, [1.0] * 2
+    refl = [paint, paint]
 
     def limb(p0, p1, thickness, y_center):
         """A box from point p0 to p1 in the x-z plane of the object frame (pitch about y)."""
@@ -266,7 +270,7 @@ def add_cyclist(buffer: PrimitiveBuffer, owner: int, x: float, y: float, ground_
         limb(hip, pedal, 0.13, side * 0.11)
         limb(shoulder, (hub - 0.1, bottom + 1.0), 0.08, side * min(0.2, bar_half - 0.04))
     _add_parts(buffer, base, heading, centers, halves, (pitch_sin, pitch_cos), material=OPAQUE,
-               reflectivity=refl, owner=owner)
+               reflectivity=refl, owner=owner, heading_sincos=heading_sincos)
     return np.array([x, y, ground_z + height / 2, length, width, height, heading])
 
 
@@ -322,7 +326,7 @@ def add_tree(buffer: PrimitiveBuffer, x: float, y: float, ground_z: float, rng=N
     radius = _uniform(rng, 1.6, 3.5)
     rz = radius * _uniform(rng, 0.7, 1.1)
     _add_parts(buffer, (x, y, ground_z + trunk_h + 0.7 * rz), _uniform(rng, 0.0, math.pi), [(0.0, 0.0, 0.0)],
-               [(radius, radius * _uniform(rng, 0.8, 1.0), rz)], shape=ELLIPSOID, material=FOLIAGE,
+               [(radius, radius * _uniform(rng, 0.8, 1.0), rz)], shape=ELLIPSOID, material=SPARSE,
                reflectivity=_uniform(rng, 0.3, 0.6), density=_uniform(rng, 0.3, 0.6))
     return radius
 
@@ -333,7 +337,7 @@ def add_bush(buffer: PrimitiveBuffer, x: float, y: float, ground_z: float, headi
     width = _uniform(rng, 0.6, 1.4)
     height = _uniform(rng, 0.5, 1.4)
     _add_parts(buffer, (x, y, ground_z + 0.4 * height), heading, [(0.0, 0.0, 0.0)],
-               [(length / 2, width / 2, height / 2)], shape=ELLIPSOID, material=FOLIAGE,
+               [(length / 2, width / 2, height / 2)], shape=ELLIPSOID, material=SPARSE,
                reflectivity=_uniform(rng, 0.3, 0.6), density=_uniform(rng, 0.5, 0.8))
 
 

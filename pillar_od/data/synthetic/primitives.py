@@ -15,16 +15,17 @@ import numpy as np
 
 from .portable_math import sincos
 
-# Shapes.
+# Shapes. Boxes are solid surfaces; ellipsoids are sparse volumes (tree crowns, bushes, spoked
+# bicycle wheels) that a crossing ray returns from with the primitive's density.
 BOX, ELLIPSOID = 0, 1
 
 # Materials: how a surface returns a pulse.
 OPAQUE = 0  # paint, concrete, cloth: Lambertian
 GLASS = 1  # windows: weak, often no return
-FOLIAGE = 2  # tree crowns and bushes: volumetric, many rays pass through, elongated returns
+SPARSE = 2  # leaves, spokes: returns from inside the volume, elongated (mixed) pulses
 RETRO = 3  # retro-reflective sign faces and number plates: bright at any angle
 
-MATERIAL_NAMES = {OPAQUE: "opaque", GLASS: "glass", FOLIAGE: "foliage", RETRO: "retro"}
+MATERIAL_NAMES = {OPAQUE: "opaque", GLASS: "glass", SPARSE: "sparse", RETRO: "retro"}
 
 
 def rotation_matrices(yaw, pitch=None) -> np.ndarray:
@@ -60,10 +61,10 @@ class Primitives:
         center: ``[P, 3]`` float64 metres, vehicle frame.
         half_size: ``[P, 3]`` float64 half extents (box) or radii (ellipsoid) along the local axes.
         rotation: ``[P, 3, 3]`` float64, columns = local axes in the vehicle frame.
-        material: ``[P]`` int8 (OPAQUE, GLASS, FOLIAGE, RETRO).
+        material: ``[P]`` int8 (OPAQUE, GLASS, SPARSE, RETRO).
         reflectivity: ``[P]`` float32 in [0, 1].
-        density: ``[P]`` float32, the fraction of rays crossing a FOLIAGE primitive that return
-            from it (1 for solid materials).
+        density: ``[P]`` float32, the fraction of rays crossing an ellipsoid that return from
+            it (boxes: 1).
         owner: ``[P]`` int32, index of the labelled object it belongs to, -1 for distractors.
     """
 
@@ -81,8 +82,8 @@ class Primitives:
 
     @property
     def solid(self) -> np.ndarray:
-        """``[P]`` bool: rays cannot enter it (boxes of a non-foliage material)."""
-        return (self.shape == BOX) & (self.material != FOLIAGE)
+        """``[P]`` bool: rays cannot enter it (the boxes)."""
+        return self.shape == BOX
 
     def corners(self) -> np.ndarray:
         """``[P, 8, 3]`` corners of each primitive's (local) bounding box, vehicle frame."""

@@ -8,9 +8,9 @@ culling never changes the result, only the work. Only (ray, primitive) pairs ins
 footprints are tested: analytic slab tests for boxes (float32, in each box's frame),
 quadratics for ellipsoids; the ground is intersected by Newton's method on every ray.
 
-Foliage (ellipsoids of material FOLIAGE) is volumetric: a ray crossing a crown returns from it
-with the primitive's ``density`` probability, at a random depth inside it, and otherwise
-passes through, so crowns look sparse and objects behind them stay partly visible.
+Ellipsoids are sparse volumes (tree crowns, bushes, spoked wheels): a ray crossing one returns
+from it with the primitive's ``density`` probability, at a random depth in its front half, and
+otherwise passes through, so crowns look sparse and objects behind them stay partly visible.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class RayHits:
         primitive: ``[H]`` int32 index of the primitive hit, GROUND (-1) for the ground.
         cos_incidence: ``[H]`` float32 |cos| of the angle between ray and surface normal.
         edge_distance: ``[H]`` float32 metres from the hit to the nearest edge of the face hit
-            (``inf`` on the ground, 0 in foliage), which makes mixed, elongated returns.
+            (``inf`` on the ground, 0 in sparse volumes), which makes mixed, elongated returns.
         pairs_tested: how many (ray, primitive) pairs the culling left (a cost measure).
     """
 
@@ -176,7 +176,7 @@ def _box_hits(frames: _Frames, prim: np.ndarray, local_d):
 
 
 def _ellipsoid_hits(frames: _Frames, prims: Primitives, prim: np.ndarray, local_d, rng: np.random.Generator):
-    """Distance of foliage returns (float32) and whether the ray returns from the ellipsoid:
+    """Distance of returns from sparse volumes (float32) and whether the ray returns from the ellipsoid:
     crossing rays return with probability ``density`` at a random depth in the front half."""
     o = [frames.origin[k][prim] * frames.inv_half[k][prim] for k in range(3)]
     dl = [local_d[k] * frames.inv_half[k][prim] for k in range(3)]
@@ -199,7 +199,7 @@ def _ellipsoid_hits(frames: _Frames, prims: Primitives, prim: np.ndarray, local_
 
 def cast(scene: Scene, pattern: RayPattern, min_range: float, max_range: float, rng: np.random.Generator) -> RayHits:
     """Casts every ray of ``pattern`` into ``scene``; returns the nearest hits within
-    [min_range, max_range] metres. ``rng`` decides foliage returns."""
+    [min_range, max_range] metres. ``rng`` decides returns from sparse volumes."""
     prims = scene.primitives
     num_rays = pattern.num_rays
     steps = pattern.azimuth_steps
@@ -266,7 +266,7 @@ def cast(scene: Scene, pattern: RayPattern, min_range: float, max_range: float, 
             edge[rows] = np.maximum(np.choose(face, [np.minimum(margin[1], margin[2]),
                                                      np.minimum(margin[0], margin[2]),
                                                      np.minimum(margin[0], margin[1])]), 0.0)
-        foliage_rows = on_prim[~box]
-        cos[foliage_rows] = 0.3 + 0.7 * rng.random(foliage_rows.shape[0], dtype=np.float32)
-        edge[foliage_rows] = 0.0
+        sparse_rows = on_prim[~box]  # no surface inside a volume: a random incidence
+        cos[sparse_rows] = 0.3 + 0.7 * rng.random(sparse_rows.shape[0], dtype=np.float32)
+        edge[sparse_rows] = 0.0
     return RayHits(valid.astype(np.int64), distance.astype(np.float64), winner, cos, edge, tested)

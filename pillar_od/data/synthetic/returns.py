@@ -10,7 +10,7 @@
   with +-5 % multiplicative noise; stands for Waymo's intensity channel.
 - Elongation, in [0, 1.5], stands for Waymo's pulse elongation: small on surfaces facing the
   sensor, larger at grazing incidence, for mixed returns at the edge of a face (within the
-  beam footprint, 3 mrad times the range) and inside foliage.
+  beam footprint, 3 mrad times the range) and inside sparse volumes (leaves, spokes).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import SensorConfig
-from .primitives import FOLIAGE, GLASS, OPAQUE, RETRO
+from .primitives import GLASS, OPAQUE, RETRO, SPARSE
 from .raycast import GROUND, RayHits
 
 BEAM_DIVERGENCE = 0.003  # radians: the footprint of a beam, for mixed returns at edges
@@ -67,8 +67,8 @@ def simulate_returns(hits: RayHits, reflectivity: np.ndarray, material: np.ndarr
     mixed = hits.edge_distance[keep] < np.float32(BEAM_DIVERGENCE) * r[keep]
     elongation = np.float32(0.03) + np.float32(0.4) * grazing * grazing + np.float32(0.02) * u[1]
     elongation[mixed] += np.float32(0.5)
-    foliage = np.nonzero(material[keep] == FOLIAGE)[0]
-    elongation[foliage] += np.float32(0.2) + np.float32(0.6) * rng.random(foliage.shape[0], dtype=np.float32)
+    sparse = np.nonzero(material[keep] == SPARSE)[0]
+    elongation[sparse] += np.float32(0.2) + np.float32(0.6) * rng.random(sparse.shape[0], dtype=np.float32)
     np.clip(elongation, 0.0, 1.5, out=elongation)
     return Returns(keep, rng_range, intensity.astype(np.float32), elongation.astype(np.float32))
 
