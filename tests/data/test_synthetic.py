@@ -470,3 +470,13 @@ def test_kitti_like_frame_is_plausible():
     assert 100_000 <= frame.points.shape[0] <= 300_000
     assert frame.points[:, :2].norm(dim=1).max() <= 120.1
     assert int((frame.num_points > 0).sum()) >= 5
+
+
+def test_an_empty_scene_gives_ground_only_and_no_labels():
+    scene = SceneBuilder().build()
+    frame = frame_from_scan(scene, scan_scene(scene, TINY.sensor, np.random.default_rng(0)), "empty")
+    assert frame.boxes.shape == (0, 7) and frame.num_points.shape == (0,)
+    assert 5_000 < frame.points.shape[0] < 30_000
+    np.testing.assert_allclose(frame.points[:, 2].numpy(), 0.0, atol=0.07)
+    batch = collate([frame, generate_frame(TINY, "train", 0)])
+    assert batch.box_batch.min() == 1 and batch.batch_size == 2

@@ -73,7 +73,9 @@ def scan_scene(scene: Scene, sensor: SensorConfig, rng: np.random.Generator) -> 
     points[:, 3] = returns.intensity
     points[:, 4] = returns.elongation
     primitive = hits.primitive[returns.index]
-    owner = np.where(primitive == GROUND, -1, scene.primitives.owner[np.maximum(primitive, 0)]).astype(np.int32)
+    owner = np.full(primitive.shape[0], -1, dtype=np.int32)
+    on_prim = primitive != GROUND
+    owner[on_prim] = scene.primitives.owner[primitive[on_prim]]
     return Scan(points, ray, primitive.astype(np.int32), owner, hits.pairs_tested)
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .primitives import BOX, ELLIPSOID, Primitives
+from .primitives import BOX, Primitives
 from .scene import Scene
 from .sensor import RayPattern
 
