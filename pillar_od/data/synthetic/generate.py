@@ -3,10 +3,14 @@
 Frame ``index`` of ``split`` with seed ``k`` draws everything from one ``numpy`` PCG64
 generator seeded by ``SeedSequence([k, split stream, index])``, so it depends on nothing
 else (not on other frames, worker processes or thread counts). Geometry uses only correctly
-rounded IEEE operations (additions, multiplications, divisions, square roots) and the
-portable sine/cosine of ``portable_math``, which makes the points the same bits on every
-machine with the same numpy random streams (numpy keeps ``PCG64`` and its
-``random`` / ``standard_normal`` / ``exponential`` / ``poisson`` / ``integers`` streams stable).
+rounded IEEE operations (additions, multiplications, divisions, square roots, written out
+rather than left to BLAS or reductions whose order may vary) and the portable sine/cosine of
+``portable_math``, which makes the points the same bits on every machine that draws the same
+random numbers: ``PCG64`` and ``SeedSequence`` are platform independent, and the Generator's
+``random``, ``standard_normal``, ``exponential`` and ``poisson`` have kept their streams since
+numpy 1.17 (``tests/data/test_synthetic.py`` checks a recorded frame fingerprint). Point
+counts come from ``points_in_boxes``, whose rounding may differ between its implementations
+for a point within micrometres of a box face.
 """
 
 from __future__ import annotations

@@ -280,7 +280,8 @@ def _frontage(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
 
 def _building(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
     depth = _u(rng, 8.0, 20.0)
-    height = 3.5 + 21.0 * float(rng.random()) ** 2  # mostly low, some towers
+    u = float(rng.random())
+    height = 3.5 + 21.0 * (u * u)  # mostly low, some towers (u * u, not u ** 2: libm pow)
     x, y = road.point(s + length / 2, side * (v0 + depth / 2))
     # The shop front is on the building's +y face: make it face the road.
     heading = road.heading + (0.0 if side < 0 else math.pi)
