@@ -113,7 +113,7 @@ def test_generation_is_identical_in_a_fresh_process_with_other_thread_counts():
 # arithmetic and numpy's stable PCG64 streams. If the generator is changed on purpose, bump
 # GENERATOR_VERSION and record the new value; a failure without such a change means frames
 # differ between machines, which breaks the dataset's promise.
-GOLDEN_TINY_TRAIN_0 = "115d879ccedcd09fea70ba8a8fa28f078290606db22621a2ea4b36d16d10d36c"
+GOLDEN_TINY_TRAIN_0 = "bfa685d3c9104752d7db5ff55302b74480432cbac87718bb012be8b8abbb594c"
 
 
 def test_frame_matches_the_recorded_fingerprint():

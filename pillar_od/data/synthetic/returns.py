@@ -6,8 +6,8 @@
   lost with probability ``dropout``, and glass loses half of them (windows return little).
 - Range: the distance plus Gaussian noise of ``range_noise_std``, clipped at
   ``range_noise_clip`` standard deviations.
-- Intensity, in [0, 1]: reflectivity times cos(incidence) (retro-reflectors: reflectivity),
-  with +-5 % multiplicative noise; stands for Waymo's intensity channel.
+- Intensity, in [0, 1]: reflectivity times (0.25 + 0.75 cos(incidence)) (retro-reflectors:
+  reflectivity), with +-5 % multiplicative noise; stands for Waymo's intensity channel.
 - Elongation, in [0, 1.5], stands for Waymo's pulse elongation: small on surfaces facing the
   sensor, larger at grazing incidence, for mixed returns at the edge of a face (within the
   beam footprint, 3 mrad times the range) and inside sparse volumes (leaves, spokes).
@@ -61,7 +61,10 @@ def simulate_returns(hits: RayHits, reflectivity: np.ndarray, material: np.ndarr
     noise = np.clip(rng.standard_normal(k, dtype=np.float32), -clip, clip) * np.float32(sensor.range_noise_std)
     rng_range = hits.distance[keep] + noise
     u = rng.random((2, k), dtype=np.float32)
-    intensity = reflectivity[keep] * shading[keep] * (np.float32(0.95) + np.float32(0.1) * u[0])
+    # Intensity keeps more of the reflectivity than the raw signal does (sensors calibrate for
+    # range and partly for angle), so that paint stays brighter than asphalt at grazing angles.
+    brightness = np.float32(0.25) + np.float32(0.75) * shading[keep]
+    intensity = reflectivity[keep] * brightness * (np.float32(0.95) + np.float32(0.1) * u[0])
     np.clip(intensity, 0.0, 1.0, out=intensity)
     grazing = np.float32(1.0) - cos[keep]
     mixed = hits.edge_distance[keep] < np.float32(BEAM_DIVERGENCE) * r[keep]
