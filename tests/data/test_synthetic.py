@@ -14,6 +14,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+import yaml
 
 import pillar_ext
 from pillar_od.data.frame import LEVEL_1, LEVEL_2, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, collate
@@ -442,6 +443,7 @@ def test_config_from_dict_round_trips_and_rejects_unknown_keys():
     assert config.seed == 3 and config.sensor.azimuth_steps == 512 and config.scene.busyness == (0.5, 1.0)
     assert config.sensor.num_beams == SensorConfig.tiny().num_beams
     assert SyntheticConfig.from_dict(config.to_dict()) == config
+    assert yaml.safe_load(yaml.safe_dump(config.to_dict())) == config.to_dict()
     assert SyntheticConfig.from_dict({"sensor": "kitti"}).sensor == SensorConfig.kitti()
     with pytest.raises(ValueError, match="no field"):
         SyntheticConfig.from_dict({"frames": 3})

@@ -303,8 +303,15 @@ class SyntheticConfig:
         return replace(config, sensor=sensor, scene=scene, **values)
 
     def to_dict(self) -> dict:
-        """Plain data (for checkpoints and YAML); ``from_dict(to_dict())`` round-trips."""
-        return asdict(self)
+        """Plain data, tuples as lists (for checkpoints and YAML); ``from_dict(to_dict())``
+        round-trips."""
+
+        def plain(value):
+            if isinstance(value, dict):
+                return {k: plain(v) for k, v in value.items()}
+            return list(value) if isinstance(value, tuple) else value
+
+        return plain(asdict(self))
 
     def cache_key(self) -> str:
         """A hex digest of everything that changes generated frames: the generator version,
