@@ -19,7 +19,6 @@ data:
   synthetic: {val_frames: 100}
   num_workers: 1
 train:
-  batch_size: 2
   steps: 800
   warmup_steps: 50
   ema_decay: 0.99

@@ -33,6 +33,7 @@ from datetime import date
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+import pillar_ext
 from pillar_od.config import load_config
 from pillar_od.data.build import build_dataset
 from pillar_od.data.frame import collate
@@ -215,18 +216,18 @@ def main(argv=None) -> int:
     parser.add_argument("--iters", type=int, default=30, help="timed repetitions")
     parser.add_argument("--warmup", type=int, default=None, help="untimed repetitions first (default: min(10, iters))")
     parser.add_argument("--train-batch", type=int, default=2, help="frames per training step")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.compile is None:
         args.compile = device.type == "cuda"
     if args.warmup is None:
         args.warmup = min(10, args.iters)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
-    header = f"# bench_model {date.today()} on {name}, torch {torch.__version__}"
-    import pillar_ext
-
-    header += f", ops: {pillar_ext.compiled_ops_status()}"
+    header = f"# bench_model {date.today()} on {name}, torch {torch.__version__}, ops: {pillar_ext.compiled_ops_status()}"
     results = [bench_preset(p, args, device) for p in args.preset]
     print_report(results, header)
     if args.json:

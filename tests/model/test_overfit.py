@@ -1,0 +1,64 @@
+"""Overfitting one synthetic frame: the loss falls and the frame's own AP gets close to 1.
+
+This exercises everything between data and metric (decoration, both views, gather, targets,
+losses, decoding, NMS, evaluation) on a problem the network must be able to solve.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pillar_od.data.frame import TYPE_VEHICLE, collate
+from pillar_od.data.synthetic import SyntheticConfig, SyntheticDataset
+from pillar_od.decode import decode_output
+from pillar_od.eval.waymo import evaluate_waymo, ground_truth_from_frames, predictions_from_detections
+from pillar_od.losses import detection_loss
+from pillar_od.model import PillarOD
+from pillar_od.targets import assign_targets
+
+from .conftest import tiny_config
+
+HALF = 12.0  # metres: the crop of the frame that is learnt
+
+
+def cropped_frame():
+    frame = SyntheticDataset(SyntheticConfig(), "train")[3]
+    inside = (frame.points[:, :2].abs() < HALF).all(dim=1)
+    keep = (frame.boxes[:, :2].abs() < HALF - 1.0).all(dim=1) & (frame.labels == TYPE_VEHICLE) & (frame.num_points > 20)
+    frame = frame.with_(points=frame.points[inside], boxes=frame.boxes[keep], labels=frame.labels[keep],
+                        num_points=frame.num_points[keep], difficulty=frame.difficulty[keep])
+    assert frame.boxes.shape[0] >= 2, "the test frame should hold a few vehicles"
+    return frame
+
+
+def test_overfitting_one_frame_reaches_ap_close_to_one():
+    torch.manual_seed(0)
+    cfg = tiny_config(None, [
+        f"model.grid.x_range=[-{HALF}, {HALF}]", f"model.grid.y_range=[-{HALF}, {HALF}]", "model.grid.shape=[48, 48]",
+        "model.grid.z_range=[-1, 4]", "model.cylindrical.z_range=[-1, 4]", "model.classes.0.center_z=0.75",
+        "model.backbone.channels=[16, 16, 32]", "model.head.width=16",
+    ])
+    frame = cropped_frame()
+    batch = collate([frame])
+    model = PillarOD(cfg.model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    heading = cfg.model.head.heading
+    losses = []
+    for _ in range(120):
+        output = model(batch.points, batch.point_batch, 1)
+        targets = assign_targets(batch.boxes, batch.labels, batch.num_points, batch.box_batch, 1, output.grid,
+                                 cfg.model.classes, heading)
+        loss = detection_loss(output, targets, cfg.loss, heading)
+        optimizer.zero_grad()
+        loss.total.backward()
+        optimizer.step()
+        losses.append(float(loss.total))
+    assert losses[-1] < 0.1 * losses[0]
+
+    model.eval()
+    with torch.no_grad():
+        (found,) = decode_output(model(batch.points, batch.point_batch, 1), cfg.model.classes, heading, cfg.decode)
+    gt = ground_truth_from_frames([frame])
+    pred = predictions_from_detections([frame.frame_id], [found.boxes], [found.scores], [found.labels])
+    ap = evaluate_waymo(gt, pred, "bev", breakdowns=("OBJECT_TYPE",))["OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1"]
+    assert ap["AP"] > 0.9, ap
