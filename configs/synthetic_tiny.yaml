@@ -1,9 +1,15 @@
 # The CPU default (python tools/train.py with no arguments and no GPU): the tiny synthetic
 # sensor (32 beams, 32 m, about 25k points a frame) and a narrow PillarOD with the paper's
 # structure (BEV + cylindrical views, bilinear gather, three backbone blocks, both heads),
-# sized to train and evaluate within 15 minutes on 2 CPU cores: one core trains (a single
-# intra-op thread, which a shared machine cannot stall), one DataLoader worker generates
-# the frames on the other.
+# sized to generate its data, train and evaluate within 15 minutes on 2 CPU cores: one core
+# trains (a single intra-op thread, which a busy machine cannot stall the way two threads
+# waiting on each other can), one DataLoader worker generates the frames on the other (the
+# tiny sensor generates about 40 frames a second, so no cache is needed).
+#
+# Tuned for the budget, measured in docs/results.md: batch 1 (twice the updates of batch 2
+# for the same frames: vehicle BEV AP 0.57 against 0.48 after 3,000 frames), rotation
+# augmentation of +-0.2 rad instead of +-pi/4 (the streets are axis-aligned; learning every
+# heading does not fit in the budget), EMA 0.99 (0.999 averages over most of a short run).
 model:
   classes:
     - {name: vehicle, center_z: 0.75}
@@ -17,11 +23,13 @@ model:
   head: {width: 32, layers: 2}
 data:
   synthetic: {val_frames: 100}
+  augment: {rotation_max: 0.2}
   num_workers: 1
 train:
-  steps: 800
-  warmup_steps: 50
+  batch_size: 1
+  steps: 3000
+  warmup_steps: 150
   ema_decay: 0.99
   cpu_threads: 1
-  log_every: 10
-  checkpoint_every: 200
+  checkpoint_every: 500
+  max_minutes: 12

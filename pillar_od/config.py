@@ -23,7 +23,7 @@ from typing import Literal, Sequence
 
 import yaml
 
-from .configtools import ConfigError, apply_overrides, parse_assignment, read_yaml, to_dict
+from .configtools import ConfigError, apply_overrides, merge_overrides, read_yaml, to_dict
 from .data.frame import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
 from .data.synthetic import SyntheticConfig
 
@@ -358,7 +358,12 @@ class TrainConfig:
     log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
     checkpoint_every: int = 1000  # steps between checkpoints (and always at the end)
     eval_every_epochs: int = 0  # 0: evaluate at the end only
-    max_minutes: float | None = None  # stop (with a checkpoint) after this much training time
+    # Training-time budget of one invocation, in minutes. From ``calibration_steps`` on, and
+    # then every 5% of the steps, the average pace decides the schedule's length: at most
+    # the configured steps, fewer when they would not fit, so that the cosine still ends at
+    # lr_end within the budget. Training stops (with a checkpoint) at the budget in any case.
+    max_minutes: float | None = None
+    calibration_steps: int = 50
     evaluate: bool = True  # evaluate on the validation split at the end
     val_pictures: int = 4  # validation frames drawn in BEV with ground truth and predictions
     cpu_threads: int = 0  # torch intra-op threads on the CPU (0: torch's default)
@@ -380,6 +385,8 @@ class TrainConfig:
             raise ValueError("log_every and checkpoint_every must be positive, eval_every_epochs >= 0")
         if self.cpu_threads < 0 or self.val_pictures < 0:
             raise ValueError("cpu_threads and val_pictures must be >= 0")
+        if self.calibration_steps < 1:
+            raise ValueError(f"calibration_steps must be positive, got {self.calibration_steps}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise ValueError(f"max_minutes must be positive when set, got {self.max_minutes}")
 
@@ -419,16 +426,17 @@ def preset_path(name_or_path: str | Path) -> Path:
 
 def load_config(preset: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
     """The defaults, then the preset's overrides (a name in ``configs/`` or a YAML path),
-    then each ``"a.b=value"`` in ``overrides``. The preset's file name is the default run
-    name. Raises :class:`ConfigError` naming the key path of anything wrong."""
+    then the ``"a.b=value"`` strings of ``overrides`` (applied together, so one may depend on
+    another). The preset's file name is the default run name. Raises :class:`ConfigError`
+    naming the key path of anything wrong."""
     config = Config()
     if preset is not None:
         path = preset_path(preset)
         data = read_yaml(path)
         data.setdefault("name", path.stem)
         config = apply_overrides(config, data)
-    for text in overrides:
-        config = apply_overrides(config, parse_assignment(text))
+    if overrides:
+        config = apply_overrides(config, merge_overrides(overrides))
     return config
 
 

@@ -229,6 +229,24 @@ def parse_assignment(text: str) -> dict:
     return nested
 
 
+def merge_overrides(assignments) -> dict:
+    """One nested mapping from several ``"a.b=value"`` strings, so that they are applied
+    (and validated) together: ``--set model.backbone.strides=... --set
+    model.backbone.upsample_strides=...`` must not fail on the state between the two."""
+    merged: dict = {}
+
+    def merge(into: dict, new: dict):
+        for key, value in new.items():
+            if isinstance(value, dict) and isinstance(into.get(key), dict):
+                merge(into[key], value)
+            else:
+                into[key] = value
+
+    for text in assignments:
+        merge(merged, parse_assignment(text))
+    return merged
+
+
 def read_yaml(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():

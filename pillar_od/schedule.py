@@ -4,6 +4,7 @@ then cosine decay to ``lr_end``, as a pure function of the step (so resuming is 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -17,15 +18,31 @@ def learning_rate(step: int, total_steps: int, warmup_steps: int, lr_start: floa
     return lr_end + (lr_peak - lr_end) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+@dataclass
+class WarmupCosine:
+    """The schedule's parameters. ``total_steps`` may be shortened during a run (to fit a
+    time budget); the checkpoint records it, so a resumed run follows the same curve."""
+
+    total_steps: int
+    warmup_steps: int
+    lr_start: float
+    lr_peak: float
+    lr_end: float
+
+    def factor(self, step: int) -> float:
+        """The learning rate of ``step`` over ``lr_peak`` (what ``LambdaLR`` multiplies)."""
+        return learning_rate(step, self.total_steps, self.warmup_steps, self.lr_start, self.lr_peak, self.lr_end) / self.lr_peak
+
+    def scheduler(self, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
+        """A ``LambdaLR`` following this schedule; sets the optimizer's base lr to ``lr_peak``."""
+        for group in optimizer.param_groups:
+            group["lr"] = self.lr_peak
+            group["initial_lr"] = self.lr_peak
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, self.factor)
+
+
 def warmup_cosine(
     optimizer: torch.optim.Optimizer, total_steps: int, warmup_steps: int, lr_start: float, lr_peak: float, lr_end: float
 ) -> torch.optim.lr_scheduler.LambdaLR:
-    """A ``LambdaLR`` applying :func:`learning_rate`; the optimizer's lr must be ``lr_peak``."""
-    for group in optimizer.param_groups:
-        group["lr"] = lr_peak
-        group["initial_lr"] = lr_peak
-
-    def factor(step: int) -> float:
-        return learning_rate(step, total_steps, warmup_steps, lr_start, lr_peak, lr_end) / lr_peak
-
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    """A ``LambdaLR`` applying :func:`learning_rate`."""
+    return WarmupCosine(total_steps, warmup_steps, lr_start, lr_peak, lr_end).scheduler(optimizer)

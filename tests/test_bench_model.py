@@ -18,5 +18,5 @@ def test_bench_model_on_the_cpu(tmp_path, capsys):
     assert "training step (batch 2" in text and "stages (fp32" in text
     (result,) = json.loads(out.read_text())["results"]
     assert result["gflops_per_frame"] > 0 and {r["dtype"] for r in result["inference"]} == {"fp32", "bf16"}
-    assert {"decoration", "scatter", "view_cnns", "gather", "backbone", "heads", "nms"} <= set(result["stages"]["fp32"])
+    assert {"decoration", "scatter", "view_cnns", "gather", "backbone", "heads", "decode_nms"} <= set(result["stages"]["fp32"])
     assert all(r["latency_ms"] > 0 and r["floor_ms"] > 0 for r in result["inference"])

@@ -125,3 +125,9 @@ def test_unknown_preset_lists_the_known_ones():
 def test_missing_yaml_file_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(Path(tmp_path / "missing.yaml"))
+
+
+def test_overrides_are_validated_together():
+    """Changing two interdependent keys one --set at a time must not fail in between."""
+    c = load_config(None, ["model.backbone.strides=[1, 2, 2]", "model.backbone.upsample_strides=[1, 2, 4]"])
+    assert c.model.output_stride == 1

@@ -12,7 +12,7 @@ that repeated runs do not measure the cache. For every preset:
   and with ``torch.compile`` of the dense networks (view CNNs, backbone, heads): median
   latency (CUDA events on the GPU), frames per second, peak memory;
 - time per stage in eager float32 and bf16 (decoration, point MLPs, scatter, view CNNs,
-  gather, backbone, heads, NMS);
+  gather, backbone, heads, decoding with NMS).
 - one training step (forward, targets, loss, backward, Adam) at ``--train-batch`` frames in
   the preset's mixed precision: median time and peak memory (``max_memory_allocated``);
 - FLOPs per frame (``torch.utils.flop_counter``: convolutions and matrix products) and the
@@ -127,6 +127,7 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     flops = counter.get_total_flops()
     result["gflops_per_frame"] = flops / 1e9
 
+    rates = {}  # measured matrix rate per dtype, TFLOP/s
     variants = [(False, model)]
     if args.compile:
         variants.append((True, compile_dense(model)))
@@ -135,11 +136,13 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
             dtype = DTYPES[dtype_name]
             run = infer(net, dtype)
             ms = median_ms(run, device, len(inputs), args.warmup, args.iters)
-            rate = matmul_tflops(device, dtype or torch.float32)
+            if dtype_name not in rates:
+                rates[dtype_name] = matmul_tflops(device, dtype or torch.float32)
+            rate = rates[dtype_name]
             floor_ms = flops / (rate * 1e12) * 1e3
             result["inference"].append({
                 "dtype": dtype_name, "compiled": compiled, "latency_ms": ms, "fps": 1e3 / ms,
-                "peak_memory_mb": peak_memory_mb(device, lambda: run(0)),
+                "peak_memory_mb": peak_memory_mb(device, lambda run=run: run(0)),
                 "matmul_tflops": rate, "floor_ms": floor_ms, "x_floor": ms / floor_ms,
             })
 
@@ -147,11 +150,11 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
         dtype = DTYPES[dtype_name]
         timer = StageTimer(device)
 
-        def staged(k):
+        def staged(k, timer=timer, dtype=dtype):
             points, batch = inputs[k]
             with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
                 output = model(points, batch, 1, timer=timer)
-            with timer.section("nms"):
+            with timer.section("decode_nms"):
                 decode_output(output, m.classes, m.head.heading, cfg.decode)
 
         for k in range(args.warmup):

@@ -67,7 +67,7 @@ def columns_from_checkpoint(args: argparse.Namespace):
     from dataclasses import replace
 
     from pillar_od.config import apply_overrides, load_config
-    from pillar_od.configtools import parse_assignment
+    from pillar_od.configtools import merge_overrides
     from pillar_od.data.build import build_dataset
     from pillar_od.eval.waymo import ground_truth_from_frames, predictions_from_detections
     from pillar_od.evaluation import run_detector
@@ -75,8 +75,8 @@ def columns_from_checkpoint(args: argparse.Namespace):
 
     detector = Detector.from_checkpoint(args.checkpoint, device=args.device)
     config = detector.config
-    for text in args.set:
-        config = apply_overrides(config, parse_assignment(text))
+    if args.set:
+        config = apply_overrides(config, merge_overrides(args.set))
     if args.config:
         config = replace(config, data=load_config(args.config, args.set).data)
     split = args.split or config.data.val_split

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from pillar_od.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pillar_od.config import ConfigError, apply_overrides, config_from_dict, config_to_dict, load_config, save_config
-from pillar_od.configtools import parse_assignment
+from pillar_od.configtools import merge_overrides
 from pillar_od.data.build import build_augmentation, build_dataset
 from pillar_od.data.frame import collate
 from pillar_od.data.sampling import EpochSampler, TrainingFrames
@@ -48,7 +48,7 @@ from pillar_od.ema import ModelEMA
 from pillar_od.evaluation import autocast_dtype, evaluate_detector
 from pillar_od.losses import detection_loss
 from pillar_od.model import PillarOD
-from pillar_od.schedule import warmup_cosine
+from pillar_od.schedule import WarmupCosine
 from pillar_od.targets import assign_targets
 
 
@@ -120,8 +120,8 @@ def main(argv=None) -> int:
             resume_path = Path(args.resume)
         checkpoint = load_checkpoint(resume_path)
         cfg = config_from_dict(checkpoint["config"])
-        for text in args.set:
-            cfg = apply_overrides(cfg, parse_assignment(text))
+        if args.set:
+            cfg = apply_overrides(cfg, merge_overrides(args.set))
     else:
         cfg = load_config(preset, args.set)
     if args.max_minutes is not None:
@@ -168,7 +168,13 @@ def main(argv=None) -> int:
     steps_per_epoch = len(sampler) // tc.batch_size
     if steps_per_epoch == 0:
         raise ConfigError(f"train.batch_size {tc.batch_size} exceeds the {len(sampler)} training frames per process")
+    # A resumed run keeps its schedule's length (a time budget may have shortened it) unless
+    # --set changed the length.
     total_steps = tc.steps or tc.epochs * steps_per_epoch
+    if checkpoint is not None:
+        saved = checkpoint["config"]["train"]
+        if (saved["steps"], saved["epochs"], saved["batch_size"]) == (tc.steps, tc.epochs, tc.batch_size):
+            total_steps = checkpoint["total_steps"]
     warmup_steps = min(tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch), total_steps - 1)
 
     # ---- model, EMA, optimiser, schedule, grad scaler ----
@@ -179,7 +185,8 @@ def main(argv=None) -> int:
     model = model.to(device, memory_format=torch.channels_last if tc.channels_last else torch.contiguous_format)
     ema = ModelEMA(model, tc.ema_decay)
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr_peak, weight_decay=tc.weight_decay)
-    scheduler = warmup_cosine(optimizer, total_steps, warmup_steps, tc.lr_start, tc.lr_peak, tc.lr_end)
+    schedule = WarmupCosine(total_steps, warmup_steps, tc.lr_start, tc.lr_peak, tc.lr_end)
+    scheduler = schedule.scheduler(optimizer)
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     step = 0
     if checkpoint is not None:
@@ -232,65 +239,91 @@ def main(argv=None) -> int:
     model.train()
     started = window_start = time.monotonic()
     window_frames = 0
+    first_step, pace_start = step, (started, step)
+    configured_steps = tc.steps or tc.epochs * steps_per_epoch
+    refit_every = max(tc.calibration_steps, configured_steps // 20)
     stop_early = False
-    while step < total_steps and not stop_early:
-        epoch, offset = divmod(step, steps_per_epoch)
-        sampler.set_epoch(epoch, start=offset * tc.batch_size)
-        for batch in loader:
-            batch = batch.to(device, non_blocking=True)
-            with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-                output = trained(batch.points, batch.point_batch, batch.batch_size)
-            targets = assign_targets(batch.boxes, batch.labels, batch.num_points, batch.box_batch, batch.batch_size,
-                                     output.grid, classes, heading, cfg.loss.min_box_points)
-            loss = detection_loss(output, targets, cfg.loss, heading)
-            if not torch.isfinite(loss.total):
-                raise RuntimeError(f"the loss is {float(loss.total)} at step {step}; lower train.lr_peak or check the data")
+    interrupted = False
+    try:
+        while step < total_steps and not stop_early:
+            epoch, offset = divmod(step, steps_per_epoch)
+            sampler.set_epoch(epoch, start=offset * tc.batch_size)
+            for batch in loader:
+                batch = batch.to(device, non_blocking=True)
+                with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+                    output = trained(batch.points, batch.point_batch, batch.batch_size)
+                targets = assign_targets(batch.boxes, batch.labels, batch.num_points, batch.box_batch, batch.batch_size,
+                                         output.grid, classes, heading, cfg.loss.min_box_points)
+                loss = detection_loss(output, targets, cfg.loss, heading)
+                if not torch.isfinite(loss.total):
+                    raise RuntimeError(f"the loss is {float(loss.total)} at step {step}; lower train.lr_peak or check the data")
 
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss.total).backward()
-            scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm or math.inf)
-            scaler.step(optimizer)
-            scaler.update()
-            scheduler.step()
-            ema.update(model)
-            step += 1
-            window_frames += batch.batch_size * dist.world_size
-            bar.update(1)
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss.total).backward()
+                scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm or math.inf)
+                scaler.step(optimizer)
+                scaler.update()
+                scheduler.step()
+                ema.update(model)
+                step += 1
+                window_frames += batch.batch_size * dist.world_size
+                bar.update(1)
 
-            if step % tc.log_every == 0 or step == total_steps:
-                values = all_reduce_mean(torch.stack([loss.total.detach(), loss.cls, loss.reg]).float()).tolist()
-                now = time.monotonic()
-                record = {
-                    "step": step, "epoch": step / steps_per_epoch, "loss": values[0], "cls": values[1], "reg": values[2],
-                    "positives": loss.num_positives, "lr": optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
-                    "frames_per_s": window_frames / max(now - window_start, 1e-9), "time_s": now - started,
-                }
-                window_start, window_frames = now, 0
-                if main_process:
-                    log_file.write(json.dumps(record) + "\n")
-                    log_file.flush()
-                    bar.set_postfix(loss=f"{values[0]:.3f}", lr=f"{record['lr']:.2e}", fps=f"{record['frames_per_s']:.1f}")
-                    if writer is not None:
-                        for key in ("loss", "cls", "reg", "lr", "grad_norm", "frames_per_s"):
-                            writer.add_scalar(f"train/{key}", record[key], step)
-            if step % tc.checkpoint_every == 0 and step < total_steps:
-                save("periodic")
-            if tc.eval_every_epochs and step % steps_per_epoch == 0 and (step // steps_per_epoch) % tc.eval_every_epochs == 0 and step < total_steps:
-                evaluate(final=False)
-                model.train()
-            if tc.max_minutes is not None:
-                out_of_time = torch.tensor(float(time.monotonic() - started > tc.max_minutes * 60), device=device)
-                stop_early = bool(all_reduce_mean(out_of_time) > 0) and step < total_steps
-            if args.stop_at_step is not None and step >= args.stop_at_step and step < total_steps:
-                stop_early = True
-            if step >= total_steps or stop_early:
-                break
+                if step % tc.log_every == 0 or step == total_steps:
+                    values = all_reduce_mean(torch.stack([loss.total.detach(), loss.cls, loss.reg]).float()).tolist()
+                    now = time.monotonic()
+                    record = {
+                        "step": step, "epoch": step / steps_per_epoch, "loss": values[0], "cls": values[1], "reg": values[2],
+                        "positives": loss.num_positives, "lr": optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
+                        "frames_per_s": window_frames / max(now - window_start, 1e-9), "time_s": now - started,
+                    }
+                    window_start, window_frames = now, 0
+                    if main_process:
+                        log_file.write(json.dumps(record) + "\n")
+                        log_file.flush()
+                        bar.set_postfix(loss=f"{values[0]:.3f}", lr=f"{record['lr']:.2e}", fps=f"{record['frames_per_s']:.1f}")
+                        if writer is not None:
+                            for key in ("loss", "cls", "reg", "lr", "grad_norm", "frames_per_s"):
+                                writer.add_scalar(f"train/{key}", record[key], step)
+                if step % tc.checkpoint_every == 0 and step < total_steps:
+                    save("periodic")
+                if tc.eval_every_epochs and step % steps_per_epoch == 0 and (step // steps_per_epoch) % tc.eval_every_epochs == 0 and step < total_steps:
+                    evaluate(final=False)
+                    model.train()
+                if tc.max_minutes is not None and step - first_step == tc.calibration_steps // 5:
+                    pace_start = (time.monotonic(), step)  # the pace leaves out the first steps (workers starting)
+                if tc.max_minutes is not None and step - first_step >= tc.calibration_steps and (step - first_step) % refit_every == 0:
+                    # Fit the schedule into the time budget, from the average pace so far: shorten it
+                    # when the configured steps would not fit, lengthen it back when the pace recovers.
+                    now = time.monotonic()
+                    pace = (now - pace_start[0]) / max(step - pace_start[1], 1)
+                    fits = min(configured_steps, step + int(0.97 * (tc.max_minutes * 60 - (now - started)) / pace))
+                    fits = max(int(broadcast_object(fits)), step + 1)
+                    if fits != total_steps:
+                        if main_process and abs(fits - total_steps) > 0.02 * total_steps:
+                            tqdm.write(f"{pace:.3f} s per step: the schedule now ends at step {fits} to fit "
+                                       f"train.max_minutes={tc.max_minutes}")
+                        total_steps = schedule.total_steps = fits
+                        bar.total = total_steps
+                        bar.refresh()
+                if tc.max_minutes is not None:
+                    out_of_time = torch.tensor(float(time.monotonic() - started > tc.max_minutes * 60), device=device)
+                    stop_early = bool(all_reduce_mean(out_of_time) > 0) and step < total_steps
+                if args.stop_at_step is not None and step >= args.stop_at_step and step < total_steps:
+                    stop_early = True
+                if step >= total_steps or stop_early:
+                    break
+    except KeyboardInterrupt:  # Ctrl-C: keep what was learnt, resumable with --resume
+        interrupted = True
     bar.close()
     elapsed = time.monotonic() - started
-    save("stopped early" if stop_early else "end of training")
+    save("interrupted" if interrupted else "stopped early" if stop_early else "end of training")
     if main_process:
         print(f"trained to step {step} of {total_steps} in {elapsed / 60:.1f} min")
+    if interrupted:
+        cleanup_distributed()
+        return 130
 
     # ---- final evaluation (EMA weights): the paper's table, metrics.json, pictures ----
     result = evaluate(final=True) if tc.evaluate else None

@@ -1,0 +1,47 @@
+"""The model, training step and inference on a GPU (skipped without one)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import pillar_od
+from pillar_od.config import CONFIG_DIR
+from pillar_od.data.frame import collate
+from pillar_od.model import PillarOD
+
+from ..tools import FAST_RUN, load_tool
+from .conftest import tiny_config
+from .scenes import make_frame
+
+PRESETS = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_presets_on_cuda_match_the_cpu(preset, dtype):
+    cfg = tiny_config(preset)
+    torch.manual_seed(0)
+    model = PillarOD(cfg.model).eval()
+    batch = collate([make_frame(0), make_frame(1)])
+    with torch.no_grad():
+        expected = model(batch.points, batch.point_batch, 2)
+        gpu = model.cuda().to(memory_format=torch.channels_last)
+        cuda_batch = batch.to("cuda")
+        with torch.autocast("cuda", dtype=dtype, enabled=dtype != torch.float32):
+            got = gpu(cuda_batch.points, cuda_batch.point_batch, 2)
+    tolerance = 1e-3 if dtype == torch.float32 else 0.1
+    torch.testing.assert_close(got.cls_logits.float().cpu(), expected.cls_logits, atol=tolerance, rtol=tolerance)
+    torch.testing.assert_close(got.box_regression.float().cpu(), expected.box_regression, atol=tolerance, rtol=tolerance)
+
+
+@pytest.mark.cuda
+def test_training_and_detection_on_cuda(tmp_path):
+    train = load_tool("train")
+    settings = [a for s in FAST_RUN + ["train.steps=3", "data.num_workers=0", "decode.score_threshold=0.0"] for a in ("--set", s)]
+    assert train.main(["--device", "cuda", "--out", str(tmp_path / "run"), *settings]) == 0
+    detector = pillar_od.Detector.from_checkpoint(tmp_path / "run" / "last.pt", device="cuda")
+    points = make_frame(0).points.cuda()
+    boxes, scores, labels = detector.detect(points)
+    assert boxes.device.type == "cuda" and boxes.shape[1] == 7 and len(scores) == len(labels) > 0
