@@ -1,5 +1,7 @@
 """Datasets, the frame containers they yield, batching and augmentation."""
 
+from .custom import CustomDataset
+from .errors import DataError
 from .frame import (
     LEVEL_1,
     LEVEL_2,
@@ -13,6 +15,8 @@ from .frame import (
     Frame,
     collate,
 )
+from .kitti import KittiDataset
+from .waymo import WaymoDataset
 
 __all__ = [
     "LEVEL_1",
@@ -24,6 +28,10 @@ __all__ = [
     "TYPE_SIGN",
     "TYPE_VEHICLE",
     "Batch",
+    "CustomDataset",
+    "DataError",
     "Frame",
+    "KittiDataset",
+    "WaymoDataset",
     "collate",
 ]

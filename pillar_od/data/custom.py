@@ -34,7 +34,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .box_points import count_points_in_boxes, difficulty_from_points
+from .label_points import count_points_in_boxes, difficulty_from_points
 from .errors import DataError
 from .file_dataset import FileFrameDataset, Transform
 from .frame import Frame

@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .box_points import difficulty_from_points
+from .label_points import difficulty_from_points
 from .errors import DataError
 from .file_dataset import FileFrameDataset, Transform
 from .frame import TYPE_CYCLIST, TYPE_NAMES, TYPE_PEDESTRIAN, TYPE_VEHICLE, Frame

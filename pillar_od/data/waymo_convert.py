@@ -27,7 +27,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from .box_points import count_points_in_boxes
+from .label_points import count_points_in_boxes
 from .errors import DataError
 from .tfrecord import read_records
 from .waymo_format import FORMAT_VERSION, WaymoFrameRecord, read_record, write_record

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import pillar_ext
-from pillar_od.data import LEVEL_1, LEVEL_2, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE
+from pillar_od.data import LEVEL_1, LEVEL_2, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, collate
 from pillar_od.data.errors import DataError
 from pillar_od.data.kitti import KittiDataset, KittiGroundTruth
 from pillar_od.data.kitti_calib import KittiCalib, box_corners_3d, read_kitti_calib
@@ -417,3 +417,12 @@ def test_real_classes_map_to_waymo_ids(shared_data):
     names = frame.meta["kitti"].names
     expected = {"Car": TYPE_VEHICLE, "Pedestrian": TYPE_PEDESTRIAN, "Cyclist": TYPE_CYCLIST}
     assert frame.labels.tolist() == [expected[n] for n in names]
+
+
+def test_dataset_runs_in_a_multi_worker_dataloader(tmp_path):
+    synthetic_kitti(tmp_path)
+    (tmp_path / "ImageSets" / "train.txt").write_text("000007\n" * 4)
+    loader = torch.utils.data.DataLoader(KittiDataset(tmp_path, "train"), batch_size=2, num_workers=2, collate_fn=collate)
+    batches = list(loader)
+    assert len(batches) == 2 and all(b.boxes.shape == (8, 7) for b in batches)
+    assert batches[0].frames[0].meta["kitti"].names == ("Car", "Van", "Truck", "Pedestrian")
