@@ -15,8 +15,9 @@ convention (:mod:`pillar_od.data.kitti_calib` converts):
 
 - ``boxes`` / ``labels``: objects whose KITTI type is in ``class_map`` (default: Car, Van,
   Truck -> vehicle 1; Pedestrian, Person_sitting -> pedestrian 2; Cyclist -> cyclist 4).
-- ``ignore_boxes``: DontCare regions (the part of each DontCare rectangle's viewing frustum
-  where the LiDAR sees something) and objects of a neighbour class left out of the map
+- ``ignore_boxes``: DontCare regions (each DontCare rectangle's viewing frustum from the
+  nearest LiDAR return inside it to ``dontcare_depth`` metres behind, where the unlabelled
+  objects it marks are) and objects of a neighbour class left out of the map
   (Van when only Car is mapped, Person_sitting when only Pedestrian is): KITTI's evaluation
   neither rewards nor punishes detections there, so training should not either.
 - ``num_points``: points inside each box (``pillar_ext.points_in_boxes``) after the optional
@@ -60,7 +61,7 @@ NEIGHBOUR_CLASSES: dict[str, str] = {"Van": "Car", "Person_sitting": "Pedestrian
 DEFAULT_IMAGE_SIZE = (1242, 375)
 POINTS_DIRS = ("velodyne", "velodyne_reduced")
 POINT_COLUMNS = 4  # x, y, z, reflectance
-_DONTCARE_MARGIN = 0.5  # metres added before and after the points seen in a DontCare frustum
+_DONTCARE_MARGIN = 0.5  # metres added in front of the nearest return in a DontCare frustum
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,8 @@ class KittiDataset(FileFrameDataset):
             stay only in ``meta["kitti"]`` (and in ``ignore_boxes`` if a neighbour class).
         crop_to_fov: keep only the points that camera 2 sees (default True).
         dontcare_regions: turn DontCare rectangles into ``ignore_boxes`` (default True).
-        max_dontcare_depth: farthest extent of a DontCare region, metres.
+        dontcare_depth: how far a DontCare region reaches behind its nearest return, metres.
+        max_dontcare_depth: returns farther than this (metres) start no DontCare region.
         image_size: ``(width, height)`` of image 2 when ``image_2/`` is absent.
         points_dir: ``"velodyne"`` or ``"velodyne_reduced"`` (default: the first present).
         on_bad_frame: ``"raise"`` or ``"skip"`` (see :mod:`pillar_od.data.file_dataset`).
@@ -124,6 +126,7 @@ class KittiDataset(FileFrameDataset):
         class_map: Mapping[str, int] | None = None,
         crop_to_fov: bool = True,
         dontcare_regions: bool = True,
+        dontcare_depth: float = 8.0,
         max_dontcare_depth: float = 80.0,
         image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
         points_dir: str | None = None,
@@ -143,6 +146,9 @@ class KittiDataset(FileFrameDataset):
                 raise ValueError(f"class_map[{name!r}] must be a positive int class id, got {class_id!r}")
         self.crop_to_fov = crop_to_fov
         self.dontcare_regions = dontcare_regions
+        if not dontcare_depth > 0 or not max_dontcare_depth > 0:
+            raise ValueError(f"dontcare_depth and max_dontcare_depth must be positive, got {dontcare_depth}, {max_dontcare_depth}")
+        self.dontcare_depth = float(dontcare_depth)
         self.max_dontcare_depth = float(max_dontcare_depth)
         self.image_size = tuple(int(v) for v in image_size)
         if frame_ids is None:
@@ -255,9 +261,11 @@ class KittiDataset(FileFrameDataset):
         return name not in self.class_map and NEIGHBOUR_CLASSES.get(name) in self.class_map
 
     def _dontcare_boxes(self, points: np.ndarray, rectangles: np.ndarray, calib: KittiCalib) -> np.ndarray:
-        """One ignore box per DontCare rectangle: the rectangle's frustum from the nearest to the
-        farthest point projecting into it (plus a margin). A rectangle no point falls into
-        has nothing to ignore and gets no box."""
+        """One ignore box per DontCare rectangle. The rectangle marks unlabelled objects, which
+        hide what lies behind them, so the nearest return inside it is on them (ground in front
+        of an object projects below the rectangle): the region is the rectangle's frustum from
+        just before that return to ``dontcare_depth`` behind it. A rectangle no return falls
+        into has nothing to ignore and gets no box."""
         uv, depth = calib.rect_to_image(calib.lidar_to_rect(points))
         regions = []
         for left, top, right, bottom in rectangles.astype(np.float64):
@@ -265,9 +273,9 @@ class KittiDataset(FileFrameDataset):
             inside &= depth <= self.max_dontcare_depth
             if not inside.any():
                 continue
-            near = max(float(depth[inside].min()) - _DONTCARE_MARGIN, _DONTCARE_MARGIN)
-            far = min(float(depth[inside].max()) + _DONTCARE_MARGIN, self.max_dontcare_depth)
-            regions.append(calib.frustum_box(np.array([left, top, right, bottom]), near, max(far, near + 2 * _DONTCARE_MARGIN)))
+            nearest = float(depth[inside].min())
+            near = max(nearest - _DONTCARE_MARGIN, _DONTCARE_MARGIN)
+            regions.append(calib.frustum_box(np.array([left, top, right, bottom]), near, nearest + self.dontcare_depth))
         return np.array(regions, dtype=np.float64).reshape(-1, 7)
 
 
