@@ -182,8 +182,9 @@ def synthetic_kitti(tmp_path, with_imagesets=True):
     points.append(grid_points_in_box(lidar_boxes["Van"][:3], lidar_boxes["Van"][3:6], -0.2))
     points.append(grid_points_in_box(lidar_boxes["Truck"][:3], [1.0, 1.0, 1.0], 0.0, per_axis=2))
     points.append(grid_points_in_box(lidar_boxes["Pedestrian"][:3], [0.2, 0.2, 0.2], 0.0, per_axis=3)[:3])
-    cluster = grid_points_in_box([40.0, -10.0, 0.0], [1.0, 1.0, 1.0], 0.0, per_axis=3)
+    cluster = grid_points_in_box([40.0, -20.0, 0.0], [1.0, 1.0, 1.0], 0.0, per_axis=3)  # nothing in front of it
     points.append(cluster)
+    points.append(np.array([[70.0, -35.0, 0.0, 0.3]]))  # background behind the cluster, same ray
     points.append(np.array([[-20.0, 0.0, 0.0, 0.1]]))  # behind the camera: out of the field of view
     uv, _ = calib.rect_to_image(calib.lidar_to_rect(cluster))
     dontcare = (*(uv.min(axis=0) - 5), *(uv.max(axis=0) + 5))
@@ -225,6 +226,8 @@ def test_dontcare_becomes_an_ignore_box_around_its_points(tmp_path):
     assert frame.ignore_boxes.shape == (1, 7)
     owner = pillar_ext.points_in_boxes(torch.from_numpy(cluster).float(), frame.ignore_boxes)
     assert (owner == 0).all()
+    background = torch.tensor([[70.0, -35.0, 0.0]])
+    assert pillar_ext.points_in_boxes(background, frame.ignore_boxes).item() == -1, "the region stops 8 m behind"
     no_regions = KittiDataset(tmp_path, "train", dontcare_regions=False).load("000007")
     assert no_regions.ignore_boxes.shape == (0, 7)
 
