@@ -37,6 +37,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 import torch
+from PIL import Image
 
 from .label_points import count_points_in_boxes, difficulty_from_points
 from .errors import DataError
@@ -142,7 +143,7 @@ class KittiDataset(FileFrameDataset):
         self.points_dir = self.split_dir / _points_dir_name(self.split_dir, points_dir)
         self.class_map = dict(DEFAULT_CLASS_MAP if class_map is None else class_map)
         for name, class_id in self.class_map.items():
-            if not isinstance(class_id, int) or class_id < 1:
+            if not isinstance(class_id, int) or isinstance(class_id, bool) or class_id < 1:
                 raise ValueError(f"class_map[{name!r}] must be a positive int class id, got {class_id!r}")
         self.crop_to_fov = crop_to_fov
         self.dontcare_regions = dontcare_regions
@@ -209,9 +210,7 @@ class KittiDataset(FileFrameDataset):
 
     def _image_size(self, image_path: Path) -> tuple[int, int]:
         if image_path.is_file():
-            from PIL import Image  # reads the header only
-
-            with Image.open(image_path) as image:
+            with Image.open(image_path) as image:  # reads the header only
                 return image.size
         return self.image_size
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 import pillar_ext
 from pillar_od.data import LEVEL_1, LEVEL_2, TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, collate
@@ -429,3 +430,19 @@ def test_dataset_runs_in_a_multi_worker_dataloader(tmp_path):
     batches = list(loader)
     assert len(batches) == 2 and all(b.boxes.shape == (8, 7) for b in batches)
     assert batches[0].frames[0].meta["kitti"].names == ("Car", "Van", "Truck", "Pedestrian")
+
+
+def test_image_2_size_sets_the_field_of_view(tmp_path):
+    synthetic_kitti(tmp_path)
+    calib = simple_calib()
+    # A point at image column ~1100: inside the default 1242-pixel width, outside a 1000-pixel image.
+    x_cam = (1100 - 600) * 20.0 / 700
+    point = calib.rect_to_lidar(np.array([[x_cam, 0.0, 20.0]]))
+    points = np.fromfile(tmp_path / "training" / "velodyne" / "000007.bin", np.float32).reshape(-1, 4)
+    np.concatenate([points, [[*point[0], 0.5]]]).astype(np.float32).tofile(tmp_path / "training" / "velodyne" / "000007.bin")
+    default = KittiDataset(tmp_path).load("000007")
+    (tmp_path / "training" / "image_2").mkdir()
+    Image.new("RGB", (1000, 300)).save(tmp_path / "training" / "image_2" / "000007.png")
+    narrow = KittiDataset(tmp_path).load("000007")
+    assert default.points.shape[0] == narrow.points.shape[0] + 1
+    assert narrow.meta["kitti"].image_size == (1000, 300)
