@@ -25,7 +25,9 @@ convention (:mod:`pillar_od.data.kitti_calib` converts):
   are unlabelled, not background). ``difficulty``: LEVEL_2 for at most 5 points, else LEVEL_1.
 - ``meta["kitti"]``: a :class:`KittiGroundTruth` with every labelled object (names,
   truncation, occlusion, 2D box, KITTI difficulty, calibration): what the KITTI evaluator
-  needs, whatever ``class_map`` keeps for training.
+  needs, whatever ``class_map`` keeps for training. :func:`kitti_eval_labels` and
+  :func:`kitti_eval_detections` turn a frame and a detector's output into the inputs of
+  :func:`pillar_od.eval.kitti.evaluate_kitti`; :func:`evaluate_kitti_frames` does both.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -43,6 +45,9 @@ from .label_points import count_points_in_boxes, difficulty_from_points
 from .errors import DataError
 from .file_dataset import FileFrameDataset, Transform
 from .frame import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, Frame
+
+if TYPE_CHECKING:
+    from ..eval.kitti import KittiDetections, KittiLabels, KittiResult
 from .kitti_calib import KittiCalib, read_kitti_calib
 from .kitti_labels import DONT_CARE, KittiLabel, kitti_difficulty, read_kitti_label
 from .point_files import check_finite, read_bin
@@ -55,6 +60,8 @@ DEFAULT_CLASS_MAP: dict[str, int] = {
     "Person_sitting": TYPE_PEDESTRIAN,
     "Cyclist": TYPE_CYCLIST,
 }
+# The KITTI class each of our class ids is evaluated as.
+KITTI_EVAL_NAMES: dict[int, str] = {TYPE_VEHICLE: "Car", TYPE_PEDESTRIAN: "Pedestrian", TYPE_CYCLIST: "Cyclist"}
 # KITTI's evaluation ignores detections of these classes when scoring their neighbour.
 NEIGHBOUR_CLASSES: dict[str, str] = {"Van": "Car", "Person_sitting": "Pedestrian"}
 # The size of most KITTI images (they vary by a few pixels between drives); used for the
@@ -276,6 +283,74 @@ class KittiDataset(FileFrameDataset):
             near = max(nearest - _DONTCARE_MARGIN, _DONTCARE_MARGIN)
             regions.append(calib.frustum_box(np.array([left, top, right, bottom]), near, nearest + self.dontcare_depth))
         return np.array(regions, dtype=np.float64).reshape(-1, 7)
+
+
+def kitti_eval_labels(frame: Frame) -> "KittiLabels":
+    """A KITTI frame's ground truth as the KITTI evaluator takes it: every labelled object (all
+    classes, whatever the training class map kept) plus its DontCare rectangles, which carry
+    no 3D extent, as in KITTI's own label files."""
+    from ..eval.kitti import KittiLabels
+
+    truth = _truth(frame)
+    n_dontcare = len(truth.dontcare_bbox)
+    return KittiLabels(
+        names=list(truth.names) + [DONT_CARE] * n_dontcare,
+        truncation=np.concatenate([truth.truncated, np.zeros(n_dontcare)]),
+        occlusion=np.concatenate([truth.occluded, np.zeros(n_dontcare, np.int64)]),
+        bbox=np.concatenate([truth.bbox, truth.dontcare_bbox]).reshape(-1, 4),
+        boxes=np.concatenate([truth.boxes, np.full((n_dontcare, 7), np.nan)]).reshape(-1, 7),
+    )
+
+
+def kitti_eval_detections(
+    frame: Frame,
+    boxes,
+    scores,
+    labels,
+    class_names: Mapping[int, str] = KITTI_EVAL_NAMES,
+) -> "KittiDetections":
+    """A detector's output for a KITTI frame as the KITTI evaluator takes it.
+
+    Args:
+        frame: the frame (its calibration projects the boxes into image 2).
+        boxes: ``[K, 7]`` LiDAR-frame boxes (tensor or array); scores ``[K]``; labels ``[K]``
+            our class ids, named with ``class_names`` (default 1 Car, 2 Pedestrian, 4
+            Cyclist; others are passed on as "DontEvaluate" and play no part).
+
+    The 2D box of each detection is its projected 3D box clipped to the image; a box wholly
+    behind the camera gets an empty 2D box, which the evaluator ignores (too small).
+    """
+    from ..eval.kitti import KittiDetections
+
+    truth = _truth(frame)
+    boxes = _numpy(boxes).reshape(-1, 7).astype(np.float64)
+    bbox = truth.calib.boxes_to_image_bbox(boxes, truth.image_size)
+    bbox[~np.isfinite(bbox).all(axis=1)] = 0.0
+    names = [class_names.get(int(label), "DontEvaluate") for label in _numpy(labels).reshape(-1)]
+    return KittiDetections(names=names, bbox=bbox, boxes=boxes, scores=_numpy(scores).reshape(-1))
+
+
+def evaluate_kitti_frames(frames: Sequence[Frame], detections: Sequence[tuple], **kwargs) -> "KittiResult":
+    """KITTI AP_R40 of per-frame ``(boxes, scores, labels)`` detections on KITTI frames
+    (``kwargs`` go to :func:`pillar_od.eval.kitti.evaluate_kitti`, e.g. ``metrics``)."""
+    from ..eval.kitti import evaluate_kitti
+
+    if len(frames) != len(detections):
+        raise ValueError(f"detections must hold one (boxes, scores, labels) per frame ({len(frames)}), got {len(detections)}")
+    labels = [kitti_eval_labels(f) for f in frames]
+    outputs = [kitti_eval_detections(f, *d) for f, d in zip(frames, detections)]
+    return evaluate_kitti(labels, outputs, **kwargs)
+
+
+def _truth(frame: Frame) -> KittiGroundTruth:
+    truth = frame.meta.get("kitti") if isinstance(frame.meta, dict) else None
+    if not isinstance(truth, KittiGroundTruth):
+        raise ValueError(f"frame {frame.frame_id} is not a KITTI frame (no meta['kitti']); read it with KittiDataset")
+    return truth
+
+
+def _numpy(value) -> np.ndarray:
+    return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
 
 
 def _split_dir(root: Path, split: str) -> Path:
