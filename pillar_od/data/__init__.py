@@ -1,6 +1,7 @@
 """Datasets, the frame containers they yield, batching and augmentation."""
 
 from .custom import CustomDataset
+from .dataset import FrameDataset, Transform
 from .errors import DataError
 from .frame import (
     LEVEL_1,
@@ -31,7 +32,9 @@ __all__ = [
     "CustomDataset",
     "DataError",
     "Frame",
+    "FrameDataset",
     "KittiDataset",
+    "Transform",
     "WaymoDataset",
     "collate",
 ]
