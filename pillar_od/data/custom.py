@@ -142,7 +142,7 @@ class CustomDataset(FileFrameDataset):
         drop_nan_points: drop NaN / infinite point rows (organised PCD clouds mark missing
             returns so) instead of failing; the count goes into ``meta["dropped_points"]``.
         on_bad_frame: ``"raise"`` or ``"skip"`` (see :mod:`pillar_od.data.file_dataset`).
-        transform: applied to each frame (augmentation).
+        transform: ``transform(frame, rng)`` applied to each frame (augmentation), or None.
     """
 
     def __init__(

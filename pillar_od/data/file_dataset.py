@@ -16,30 +16,39 @@ is replaced by the next good one; either way it is warned about and counted in
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-from typing import Callable, Sequence
+from abc import abstractmethod
+from typing import Sequence
 
-from torch.utils.data import Dataset
-
+from .dataset import FrameDataset, Transform
 from .errors import DataError, SkipLog, check_policy
 from .frame import Frame
 
-Transform = Callable[[Frame], Frame]
+__all__ = ["FileFrameDataset", "Transform"]
 
 
-class FileFrameDataset(Dataset, ABC):
-    """A map-style dataset of frames stored in files; subclasses define ``_check`` and ``_load``.
+class FileFrameDataset(FrameDataset):
+    """A :class:`~pillar_od.data.dataset.FrameDataset` of frames stored in files; subclasses
+    define ``_check`` and ``_load``.
 
     Args:
-        frame_ids: the frames, in order.
+        frame_ids: the frames, in order (their keys for ``_check`` and ``_load``).
         name: for messages.
         on_bad_frame: ``"raise"`` or ``"skip"`` (see the module docstring).
-        transform: applied to every loaded frame (augmentation), or None.
+        transform: ``transform(frame, rng)`` applied to every loaded frame (augmentation), or None.
+        augment_seed: see :class:`~pillar_od.data.dataset.FrameDataset`.
     """
 
-    def __init__(self, frame_ids: Sequence[str], *, name: str, on_bad_frame: str = "raise", transform: Transform | None = None):
+    def __init__(
+        self,
+        frame_ids: Sequence[str],
+        *,
+        name: str,
+        on_bad_frame: str = "raise",
+        transform: Transform | None = None,
+        augment_seed: int | None = None,
+    ):
+        super().__init__(transform, augment_seed)
         self.on_bad_frame = check_policy(on_bad_frame)
-        self.transform = transform
         self.skip_log = SkipLog(name)
         kept = []
         for frame_id in frame_ids:
@@ -68,21 +77,18 @@ class FileFrameDataset(Dataset, ABC):
         """The frame ``frame_id`` without the transform; DataError if it is bad (any policy)."""
         return self._load(frame_id)
 
-    def __getitem__(self, index: int) -> Frame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(f"frame index {index} out of range for {len(self)} frames")
-        index %= len(self)
+    def load_frame(self, index: int) -> Frame:
+        """Frame ``index`` without the transform; under ``on_bad_frame="skip"`` a frame that
+        fails to read is replaced by the next good one (and reported once)."""
         for attempt in range(len(self)):
             frame_id = self.frame_ids[(index + attempt) % len(self)]
             if frame_id in self._failed:
                 continue
             try:
-                frame = self._load(frame_id)
+                return self._load(frame_id)
             except DataError as error:
                 if self.on_bad_frame == "raise":
                     raise
                 self.skip_log.record(frame_id, error)
                 self._failed.add(frame_id)
-                continue
-            return self.transform(frame) if self.transform is not None else frame
         raise RuntimeError(f"{self.skip_log.dataset}: every frame failed to load; see the warnings")

@@ -74,7 +74,8 @@ _DONTCARE_MARGIN = 0.5  # metres added in front of the nearest return in a DontC
 
 @dataclass(frozen=True)
 class KittiGroundTruth:
-    """Everything KITTI's evaluation needs of one frame, in ``Frame.meta["kitti"]``.
+    """Everything KITTI's evaluation needs of one frame, in ``Frame.meta["kitti"]``: the frame
+    as read (augmentation moves ``Frame.boxes``, not this; evaluation frames are not augmented).
 
     Attributes:
         names: ``[K]`` KITTI types of every labelled object but DontCare.
@@ -122,7 +123,7 @@ class KittiDataset(FileFrameDataset):
         image_size: ``(width, height)`` of image 2 when ``image_2/`` is absent.
         points_dir: ``"velodyne"`` or ``"velodyne_reduced"`` (default: the first present).
         on_bad_frame: ``"raise"`` or ``"skip"`` (see :mod:`pillar_od.data.file_dataset`).
-        transform: applied to each frame (augmentation).
+        transform: ``transform(frame, rng)`` applied to each frame (augmentation), or None.
     """
 
     def __init__(

@@ -7,6 +7,7 @@ import torch
 
 import pillar_ext
 
+from .box_points import points_in_boxes_fast
 from .frame import LEVEL_1, LEVEL_2, LEVEL_UNSET
 
 # Waymo's rule, used for every dataset: a box with at most this many points is LEVEL_2.
@@ -22,7 +23,8 @@ def count_points_in_boxes(points: np.ndarray | torch.Tensor, boxes: np.ndarray |
 
     ``points_in_boxes`` gives each point to the *first* box containing it; where boxes overlap
     (a rider inside a bicycle's box, say), the later box is recounted on its own, so every box
-    gets its full count.
+    gets its full count. (``points_in_boxes_fast`` tests each box only on the points near it,
+    with the same result as ``pillar_ext.points_in_boxes`` on all of them.)
     """
     pts = torch.as_tensor(np.asarray(points)[:, :3] if isinstance(points, np.ndarray) else points[:, :3])
     bxs = torch.as_tensor(np.asarray(boxes) if isinstance(boxes, np.ndarray) else boxes)
@@ -30,14 +32,14 @@ def count_points_in_boxes(points: np.ndarray | torch.Tensor, boxes: np.ndarray |
     m = bxs.shape[0]
     if m == 0:
         return np.zeros(0, dtype=np.int64)
-    owner = pillar_ext.points_in_boxes(pts, bxs)
+    owner = points_in_boxes_fast(pts, bxs)
     counts = torch.bincount(owner[owner >= 0], minlength=m)
     if m > 1:
         overlap = pillar_ext.box_iou_3d(bxs, bxs) > 0
         overlap.fill_diagonal_(False)
         shadowed = overlap.tril().any(dim=1)  # overlaps an earlier box, which took the shared points
         for i in torch.nonzero(shadowed).flatten().tolist():
-            counts[i] = int((pillar_ext.points_in_boxes(pts, bxs[i : i + 1]) == 0).sum())
+            counts[i] = int((points_in_boxes_fast(pts, bxs[i : i + 1]) == 0).sum())
     return counts.numpy().astype(np.int64)
 
 

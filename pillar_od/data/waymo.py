@@ -67,7 +67,7 @@ class WaymoDataset(FileFrameDataset):
         segments: only these segment folder names.
         frame_stride: keep every k-th frame of each segment (the paper's code used all frames).
         on_bad_frame: ``"raise"`` or ``"skip"`` (see :mod:`pillar_od.data.file_dataset`).
-        transform: applied to each frame (augmentation).
+        transform: ``transform(frame, rng)`` applied to each frame (augmentation), or None.
     """
 
     def __init__(

@@ -298,3 +298,14 @@ def test_bad_arguments_and_ambiguous_files_are_named(tmp_path):
         CustomDataset(tmp_path, CLASS_MAP)
     with pytest.raises(ValueError, match="has no points/ folder"):
         CustomDataset(tmp_path / "labels", CLASS_MAP)
+
+
+def test_overlapping_boxes_each_count_their_shared_points():
+    from pillar_od.data.label_points import count_points_in_boxes
+
+    bicycle = [5.0, 0.0, 0.5, 1.8, 0.6, 1.0, 0.0]
+    rider = [5.0, 0.0, 1.0, 0.8, 0.6, 1.8, 0.0]  # shares the bicycle's upper middle
+    points = grid_points_in_box(bicycle[:3], bicycle[3:6], 0.0, per_axis=6)
+    inside_rider = (np.abs(points[:, 0] - 5.0) < 0.4) & (np.abs(points[:, 2] - 1.0) < 0.9)
+    counts = count_points_in_boxes(points, np.array([bicycle, rider], np.float32))
+    assert counts.tolist() == [216, int(inside_rider.sum())] and inside_rider.sum() > 0

@@ -446,3 +446,13 @@ def test_image_2_size_sets_the_field_of_view(tmp_path):
     narrow = KittiDataset(tmp_path).load("000007")
     assert default.points.shape[0] == narrow.points.shape[0] + 1
     assert narrow.meta["kitti"].image_size == (1000, 300)
+
+
+def test_transform_moves_points_and_boxes_together(tmp_path):
+    from pillar_od.data.augment import RandomMirrorY
+
+    synthetic_kitti(tmp_path)
+    plain = KittiDataset(tmp_path).load("000007")
+    mirrored = KittiDataset(tmp_path, transform=RandomMirrorY(1.0))[0]
+    np.testing.assert_allclose(mirrored.boxes[:, 1].numpy(), -plain.boxes[:, 1].numpy(), atol=1e-6)
+    np.testing.assert_allclose(mirrored.points[:, 1].numpy(), -plain.points[:, 1].numpy(), atol=1e-6)
