@@ -343,9 +343,14 @@ def evaluate_kitti_frames(frames: Sequence[Frame], detections: Sequence[tuple], 
     return evaluate_kitti(labels, outputs, **kwargs)
 
 
+def is_kitti_frame(frame: Frame) -> bool:
+    """Whether ``frame`` came from :class:`KittiDataset` (and so can be scored the KITTI way)."""
+    return isinstance(frame.meta, dict) and isinstance(frame.meta.get("kitti"), KittiGroundTruth)
+
+
 def _truth(frame: Frame) -> KittiGroundTruth:
     truth = frame.meta.get("kitti") if isinstance(frame.meta, dict) else None
-    if not isinstance(truth, KittiGroundTruth):
+    if not is_kitti_frame(frame):
         raise ValueError(f"frame {frame.frame_id} is not a KITTI frame (no meta['kitti']); read it with KittiDataset")
     return truth
 
