@@ -53,10 +53,11 @@ TORCH_LIBRARY(pillar_ext, m) {
   // Rotated-box overlap; iou_type is "bev" or "3d". [N, M], or [N] when aligned.
   m.def("box_iou(Tensor a, Tensor b, str iou_type, bool aligned) -> Tensor");
 
-  // Greedy rotated NMS; labels (optional) keep classes apart. keep: int64 indices.
+  // Greedy rotated NMS; labels (optional) keep classes apart; at most max_output boxes
+  // (-1: no limit), so that the greedy pass can stop early. keep: int64 indices.
   m.def(
       "nms_rotated(Tensor boxes, Tensor scores, Tensor? labels, float iou_threshold, "
-      "str iou_type) -> Tensor");
+      "str iou_type, int max_output=-1) -> Tensor");
 
   // Lowest index of the box strictly containing each point, -1 if none. [N] int64.
   m.def("points_in_boxes(Tensor points, Tensor boxes, bool bev_only) -> Tensor");

@@ -45,3 +45,12 @@ def validating() -> bool:
     """Whether data-dependent checks (which read values on the host) may run now: not while
     torch.compile traces, where the kernels' own memory-safe handling applies instead."""
     return not torch.compiler.is_compiling()
+
+
+def register_geometry_autocast(op: str) -> None:
+    """Makes ``op`` run in float32 under ``torch.autocast`` on every device type that has
+    autocast (float16 / bfloat16 inputs are upcast; float64 stays float64): box geometry in
+    half precision would lose centimetres at tens of metres."""
+    for device_type in ("cpu", "cuda"):
+        if torch.amp.is_autocast_available(device_type):
+            torch.library.register_autocast(op, device_type, torch.float32)

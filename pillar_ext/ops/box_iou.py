@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from .. import _loader
 from .._loader import use_compiled
 from ..reference.box_iou import box_iou_reference
-from ._checks import FLOAT_DTYPES, check_same_device, check_tensor, geometry_dtype
+from ._checks import FLOAT_DTYPES, check_same_device, check_tensor, geometry_dtype, register_geometry_autocast
 
 
 def _box_iou(a: torch.Tensor, b: torch.Tensor, iou_type: str, aligned: bool) -> torch.Tensor:
@@ -33,13 +34,34 @@ def box_iou_bev(a: torch.Tensor, b: torch.Tensor, aligned: bool = False) -> torc
         aligned: pair row i of ``a`` with row i of ``b``.
 
     Returns:
-        ``[N, M]`` (``[N]`` when aligned) in [0, 1], float32 (float64 for float64 input). Boxes
-        with a non-positive size or a non-finite value overlap nothing (IoU 0).
+        ``[N, M]`` (``[N]`` when aligned) in [0, 1]: intersection area over union area.
+        float32 for float32 and half inputs (geometry always runs in float32 or better, also
+        under autocast), float64 when either input is float64. Boxes with a non-positive
+        size (l, w or h) or a non-finite value overlap nothing (IoU 0, never NaN); boxes that
+        only touch give 0. The result is symmetric: ``iou(a, b) == iou(b, a).T`` exactly.
+
+    Accuracy (float32): within 1e-4 of exact polygon geometry for centres within +-500 m
+    and sizes 0.05-30 m (measured: below 1e-6); identical boxes give 1 at any heading and
+    position. The compiled CPU and CUDA kernels give the same bits.
     """
     return _box_iou(a, b, "bev", aligned)
 
 
 def box_iou_3d(a: torch.Tensor, b: torch.Tensor, aligned: bool = False) -> torch.Tensor:
     """3D IoU as Waymo defines it: BEV intersection area times z overlap, over the union
-    volume. Arguments and result as :func:`box_iou_bev`."""
+    volume. Boxes without z overlap (including touching faces) give 0. Arguments, result
+    and guarantees as :func:`box_iou_bev`."""
     return _box_iou(a, b, "3d", aligned)
+
+
+if _loader.LOADED:
+
+    @torch.library.register_fake("pillar_ext::box_iou")
+    def _box_iou_fake(a, b, iou_type, aligned):
+        torch._check(a.dim() == 2 and b.dim() == 2, lambda: "a and b must be [N, 7] and [M, 7]")
+        if aligned:
+            torch._check(a.shape[0] == b.shape[0], lambda: "aligned=True needs as many rows in b as in a")
+            return a.new_empty((a.shape[0],))
+        return a.new_empty((a.shape[0], b.shape[0]))
+
+    register_geometry_autocast("pillar_ext::box_iou")

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import torch
 
-_PAIRS_PER_CHUNK = 1 << 16
+_PAIRS_PER_CHUNK = 1 << 16  # pairs per polygon computation (24 candidate points each)
+_DENSE_PAIRS_PER_CHUNK = 1 << 20  # pairs per distance test of the dense [N, M] case
 
 # Corner order (counter-clockwise in the box frame): (+l, +w), (-l, +w), (-l, -w), (+l, -w).
 _SIGNS = ((0.5, 0.5), (-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5))
@@ -110,6 +111,21 @@ def _paired_iou(a: torch.Tensor, b: torch.Tensor, iou_type: str) -> torch.Tensor
     return torch.where(ok, iou, torch.zeros_like(iou))
 
 
+def _iou_of_pairs(a: torch.Tensor, b: torch.Tensor, iou_type: str) -> torch.Tensor:
+    """[K] float64 IoU of paired boxes [K, 7]. Pairs whose circumscribed circles do not
+    meet (most pairs of a scene) are 0 without forming polygons; so are pairs with a
+    non-finite value (the comparison is False for NaN)."""
+    a, b = a.double(), b.double()
+    reach = (a[:, 3:5].norm(dim=1) + b[:, 3:5].norm(dim=1)) / 2
+    near = (a[:, :2] - b[:, :2]).norm(dim=1) < reach
+    iou = torch.zeros(a.shape[0], dtype=torch.float64, device=a.device)
+    idx = torch.nonzero(near).flatten()
+    for i in range(0, idx.numel(), _PAIRS_PER_CHUNK):
+        chunk = idx[i : i + _PAIRS_PER_CHUNK]
+        iou[chunk] = _paired_iou(a[chunk], b[chunk], iou_type)
+    return iou
+
+
 def box_iou_reference(
     a: torch.Tensor, b: torch.Tensor, iou_type: str = "bev", aligned: bool = False
 ) -> torch.Tensor:
@@ -118,21 +134,19 @@ def box_iou_reference(
     ``iou_type`` "bev": rotated rectangle IoU in x-y. "3d": BEV intersection times z overlap
     over the union volume (Waymo's definition). ``aligned``: ``a [N, 7]`` against ``b [N, 7]``
     row by row, giving ``[N]``; otherwise every pair, ``[N, M]``. Boxes with a non-positive
-    size or a non-finite value overlap nothing (IoU 0). Returns the dtype of ``a``.
+    size or a non-finite value overlap nothing (IoU 0). Computed in float64; returns the
+    dtype of ``a``.
     """
     out_dtype = a.dtype
     if aligned:
-        pairs_a, pairs_b, shape = a, b, (a.shape[0],)
-    else:
-        n, m = a.shape[0], b.shape[0]
-        pairs_a = a[:, None, :].expand(n, m, 7).reshape(-1, 7)
-        pairs_b = b[None, :, :].expand(n, m, 7).reshape(-1, 7)
-        shape = (n, m)
-    total = pairs_a.shape[0]
-    if total == 0:
-        return a.new_zeros(shape, dtype=out_dtype)
-    chunks = [
-        _paired_iou(pairs_a[i : i + _PAIRS_PER_CHUNK], pairs_b[i : i + _PAIRS_PER_CHUNK], iou_type)
-        for i in range(0, total, _PAIRS_PER_CHUNK)
-    ]
-    return torch.cat(chunks).to(out_dtype).view(shape)
+        return _iou_of_pairs(a, b, iou_type).to(out_dtype)
+    n, m = a.shape[0], b.shape[0]
+    out = torch.zeros((n, m), dtype=torch.float64, device=a.device)
+    rows = max(1, _DENSE_PAIRS_PER_CHUNK // max(m, 1))
+    for start in range(0, n, rows):
+        part = a[start : start + rows]
+        k = part.shape[0]
+        pairs_a = part[:, None, :].expand(k, m, 7).reshape(-1, 7)
+        pairs_b = b[None, :, :].expand(k, m, 7).reshape(-1, 7)
+        out[start : start + k] = _iou_of_pairs(pairs_a, pairs_b, iou_type).view(k, m)
+    return out.to(out_dtype)

@@ -1,4 +1,4 @@
-"""Reference of ``nms_rotated``: the textbook greedy loop over a dense IoU matrix."""
+"""Reference of ``nms_rotated``: the textbook greedy loop, with float64 IoU computed lazily."""
 
 from __future__ import annotations
 
@@ -13,28 +13,38 @@ def nms_rotated_reference(
     iou_threshold: float,
     iou_type: str = "3d",
     labels: torch.Tensor | None = None,
+    max_output: int | None = None,
 ) -> torch.Tensor:
     """Greedy NMS: visit boxes by decreasing score (equal scores: lower index first); keep a
     box unless its IoU with an already kept box is strictly greater than ``iou_threshold``.
-    With ``labels``, only boxes of the same label suppress each other. Returns the kept
-    indices (int64, on the input device) in visiting order.
+    With ``labels``, only boxes of the same label suppress each other. Stops after
+    ``max_output`` kept boxes. Returns the kept indices (int64, on the input device) in
+    visiting order.
+
+    Each kept box is compared with the later boxes still alive, in float64 (the IoU of the
+    reference :func:`box_iou_reference`) and against the threshold as a float64 number.
     """
     n = boxes.shape[0]
-    if n == 0:
-        return torch.zeros((0,), dtype=torch.int64, device=boxes.device)
+    device = boxes.device
+    if n == 0 or max_output == 0:
+        return torch.zeros((0,), dtype=torch.int64, device=device)
     order = torch.sort(scores, descending=True, stable=True).indices
-    sorted_boxes = boxes[order]
-    over = box_iou_reference(sorted_boxes, sorted_boxes, iou_type) > iou_threshold
-    if labels is not None:
-        sorted_labels = labels[order]
-        over &= sorted_labels[:, None] == sorted_labels[None, :]
-    over = over.cpu()
-    suppressed = torch.zeros(n, dtype=torch.bool)
+    sorted_boxes = boxes[order].double()
+    sorted_labels = labels[order] if labels is not None else None
+    alive = torch.ones(n, dtype=torch.bool)  # on the host: the loop reads it every step
     keep = []
     for i in range(n):
-        if suppressed[i]:
+        if not alive[i]:
             continue
         keep.append(i)
-        suppressed |= over[i]
-    kept = torch.tensor(keep, dtype=torch.int64, device=boxes.device)
+        if max_output is not None and len(keep) >= max_output:
+            break
+        later = torch.nonzero(alive[i + 1 :]).flatten().to(device) + (i + 1)
+        if sorted_labels is not None:
+            later = later[sorted_labels[later] == sorted_labels[i]]
+        if later.numel() == 0:
+            continue
+        iou = box_iou_reference(sorted_boxes[i : i + 1].expand(later.numel(), 7), sorted_boxes[later], iou_type, aligned=True)
+        alive[later[iou > iou_threshold].cpu()] = False
+    kept = torch.tensor(keep, dtype=torch.int64, device=device)
     return order[kept]

@@ -1,0 +1,170 @@
+// nms_rotated on CUDA: greedy rotated NMS with the whole greedy pass on the device.
+//
+//   1. Sort the scores on the device (stable, descending: equal scores lower index first)
+//      and gather boxes and labels in that order.
+//   2. Mask kernel: for sorted boxes i < j, bit j of mask[i] says that box i would suppress
+//      box j (same label, IoU > threshold), in words of 64 boxes; only the upper triangle
+//      of 64 x 64 tiles is computed.
+//   3. Resolve kernel, one thread block: walks the 64-box column blocks in order; for each,
+//      the 'removed' word is final, so one thread resolves the block's own 64 boxes
+//      serially in a register from the diagonal words, and then all threads OR the rows of
+//      the boxes it kept into the shared 'removed' bitset of the later blocks. It writes the
+//      kept indices and their count.
+//   4. Only the count is copied to the host, to size the result.
+// The IoU is the shared geometry of box_geometry.h, compared as `double(iou) > threshold`,
+// exactly as on the CPU, so both devices keep the same boxes.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cstdint>
+
+#include "../box_geometry.h"
+#include "../geometry_args.h"
+
+namespace pillar {
+namespace {
+
+constexpr int kBlockBoxes = 64;  // boxes per mask word
+// The resolve kernel keeps one 'removed' word per column block in shared memory; with the
+// 48 KiB every GPU offers without opting in, that bounds N. (The mask itself needs
+// N^2 / 8 bytes, 18 GiB at that bound: reduce detections with a score threshold or top-k.)
+constexpr int64_t kMaxColumnBlocks = 5632;
+
+template <typename T>
+__global__ void nms_mask_kernel(const T* __restrict__ boxes, const int64_t* __restrict__ labels,
+                                int64_t n, int64_t col_blocks, geometry::IouType type,
+                                double iou_threshold, uint64_t* __restrict__ mask) {
+  const int64_t row_block = blockIdx.y, col_block = blockIdx.x;
+  if (col_block < row_block) return;  // lower triangle: never read
+  const int64_t row_start = row_block * kBlockBoxes, col_start = col_block * kBlockBoxes;
+  const int rows = static_cast<int>(min(static_cast<int64_t>(kBlockBoxes), n - row_start));
+  const int cols = static_cast<int>(min(static_cast<int64_t>(kBlockBoxes), n - col_start));
+
+  __shared__ geometry::Box<T> col_boxes[kBlockBoxes];
+  __shared__ int64_t col_labels[kBlockBoxes];
+  const int t = threadIdx.x;
+  if (t < cols) {
+    col_boxes[t] = geometry::load_box(boxes + 7 * (col_start + t));
+    col_labels[t] = labels ? labels[col_start + t] : 0;
+  }
+  __syncthreads();
+  if (t >= rows) return;
+
+  const int64_t i = row_start + t;
+  const geometry::Box<T> box = geometry::load_box(boxes + 7 * i);
+  const int64_t label = labels ? labels[i] : 0;
+  uint64_t bits = 0;
+  for (int j = (row_block == col_block) ? t + 1 : 0; j < cols; ++j) {
+    if (col_labels[j] != label) continue;
+    const T iou = geometry::box_iou(box, col_boxes[j], type);
+    if (static_cast<double>(iou) > iou_threshold) bits |= 1ull << j;
+  }
+  mask[i * col_blocks + col_block] = bits;
+}
+
+__global__ void nms_resolve_kernel(const uint64_t* __restrict__ mask, int64_t n, int64_t col_blocks,
+                                   const int64_t* __restrict__ order, int64_t max_output,
+                                   int64_t* __restrict__ keep, int64_t* __restrict__ count) {
+  extern __shared__ uint64_t removed[];  // [col_blocks]: bit r of word c: box 64c + r removed
+  __shared__ uint64_t diagonal[kBlockBoxes];
+  __shared__ int64_t block_order[kBlockBoxes];
+  __shared__ uint64_t kept_word;
+  __shared__ int64_t kept;
+  const int t = threadIdx.x;
+  for (int64_t c = t; c < col_blocks; c += blockDim.x) removed[c] = 0;
+  if (t == 0) kept = 0;
+  __syncthreads();
+
+  for (int64_t b = 0; b < col_blocks; ++b) {
+    const int64_t start = b * kBlockBoxes;
+    const int rows = static_cast<int>(min(static_cast<int64_t>(kBlockBoxes), n - start));
+    if (t < rows) {
+      diagonal[t] = mask[(start + t) * col_blocks + b];
+      block_order[t] = order[start + t];
+    }
+    __syncthreads();
+    if (t == 0) {
+      // 'removed' of this block is final: every earlier block has been ORed in.
+      uint64_t gone = removed[b];
+      uint64_t mine = 0;
+      int64_t k = kept;
+      for (int r = 0; r < rows; ++r) {
+        if ((gone >> r) & 1ull) continue;
+        if (max_output >= 0 && k >= max_output) break;
+        mine |= 1ull << r;
+        keep[k++] = block_order[r];
+        gone |= diagonal[r];
+      }
+      kept_word = mine;
+      kept = k;
+    }
+    __syncthreads();
+    const uint64_t mine = kept_word;
+    if (max_output >= 0 && kept >= max_output) break;  // the same for every thread
+    if (mine != 0) {
+      for (int64_t c = b + 1 + t; c < col_blocks; c += blockDim.x) {
+        uint64_t acc = 0;
+        for (uint64_t bits = mine; bits != 0; bits &= bits - 1) {
+          const int r = __ffsll(static_cast<long long>(bits)) - 1;
+          acc |= mask[(start + r) * col_blocks + c];
+        }
+        removed[c] |= acc;
+      }
+    }
+    __syncthreads();
+  }
+  if (t == 0) *count = kept;
+}
+
+at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
+                            const c10::optional<at::Tensor>& labels, double iou_threshold,
+                            c10::string_view iou_type, int64_t max_output) {
+  check_nms_args(boxes, scores, labels, iou_threshold, max_output, c10::DeviceType::CUDA);
+  const geometry::IouType type = parse_iou_type(std::string(iou_type));
+  const c10::cuda::CUDAGuard guard(boxes.device());
+  const int64_t n = boxes.size(0);
+  const at::TensorOptions index_options = boxes.options().dtype(at::kLong);
+  if (n == 0 || max_output == 0) return at::empty({0}, index_options);
+  const int64_t col_blocks = (n + kBlockBoxes - 1) / kBlockBoxes;
+  TORCH_CHECK(col_blocks <= kMaxColumnBlocks, "nms_rotated on CUDA takes at most ",
+              kMaxColumnBlocks * kBlockBoxes, " boxes, got ", n,
+              " (reduce them with a score threshold or top-k first)");
+
+  const at::Tensor order = std::get<1>(scores.sort(/*stable=*/true, /*dim=*/0, /*descending=*/true));
+  const at::Tensor sorted_boxes = boxes.index_select(0, order).contiguous();
+  at::Tensor sorted_labels;
+  if (labels.has_value()) sorted_labels = labels->index_select(0, order).contiguous();
+  const int64_t* labels_ptr = labels.has_value() ? sorted_labels.data_ptr<int64_t>() : nullptr;
+
+  at::Tensor mask = at::empty({n, col_blocks}, index_options);
+  at::Tensor keep = at::empty({n}, index_options);
+  at::Tensor count = at::empty({1}, index_options);
+  uint64_t* mask_ptr = reinterpret_cast<uint64_t*>(mask.data_ptr<int64_t>());
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+
+  const dim3 grid(static_cast<unsigned>(col_blocks), static_cast<unsigned>(col_blocks));
+  AT_DISPATCH_FLOATING_TYPES(boxes.scalar_type(), "nms_rotated_cuda", [&] {
+    nms_mask_kernel<scalar_t><<<grid, kBlockBoxes, 0, stream>>>(
+        sorted_boxes.data_ptr<scalar_t>(), labels_ptr, n, col_blocks, type, iou_threshold, mask_ptr);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  const int threads = static_cast<int>(std::min<int64_t>(1024, std::max<int64_t>(kBlockBoxes, (col_blocks + 31) / 32 * 32)));
+  nms_resolve_kernel<<<1, threads, col_blocks * sizeof(uint64_t), stream>>>(
+      mask_ptr, n, col_blocks, order.data_ptr<int64_t>(), max_output, keep.data_ptr<int64_t>(),
+      count.data_ptr<int64_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  // The one host synchronisation: the number of kept boxes sizes the result.
+  const int64_t kept = count.item<int64_t>();
+  return keep.narrow(0, 0, kept);
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) { m.impl("nms_rotated", &nms_rotated_cuda); }
+
+}  // namespace pillar
