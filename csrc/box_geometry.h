@@ -342,6 +342,33 @@ PILLAR_HOST_DEVICE PILLAR_INLINE Strict<T> polygon_area(const Strict<T>* x, cons
   return area > S(T(0)) ? area : S(T(0));
 }
 
+// The far-apart test on its own, for loops that test one box against many: a box's BEV
+// centre and the square of its half diagonal.
+template <typename T>
+struct BoxReach {
+  T x, y, half_diagonal2;
+};
+
+template <typename T>
+PILLAR_HOST_DEVICE PILLAR_INLINE BoxReach<T> make_box_reach(const Box<T>& b) {
+  using S = Strict<T>;
+  const S half(T(0.5));
+  const S hl = S(b.l) * half, hw = S(b.w) * half;
+  return BoxReach<T>{b.x, b.y, (hl * hl + hw * hw).v};
+}
+
+// True when the boxes' circumscribed circles cannot meet, so that their intersection is
+// empty. Tests dist^2 >= 2 (ra^2 + rb^2), which (ra + rb)^2 never exceeds: conservative and
+// free of square roots. Symmetric bit for bit, and exactly the first test of
+// bev_intersection, so callers may skip pairs with it without changing any result.
+template <typename T>
+PILLAR_HOST_DEVICE PILLAR_INLINE bool circles_apart(const BoxReach<T>& a, const BoxReach<T>& b) {
+  using S = Strict<T>;
+  const S dx = S(b.x) - S(a.x), dy = S(b.y) - S(a.y);
+  const S reach2 = S(a.half_diagonal2) + S(b.half_diagonal2);
+  return dx * dx + dy * dy >= reach2 + reach2;
+}
+
 // Intersection area of the BEV rectangles of two valid boxes, in square metres. Computed
 // in a's frame: b's quadrilateral is clipped by a's four sides (Sutherland-Hodgman).
 // Pairs whose bounding circles, or b's circle and a's side slabs, do not meet return 0
@@ -354,12 +381,9 @@ PILLAR_HOST_DEVICE PILLAR_INLINE Strict<T> bev_intersection(const Box<T>& a, con
   const S ahl = S(a.l) * half, ahw = S(a.w) * half;
   const S bhl = S(b.l) * half, bhw = S(b.w) * half;
 
-  // Far apart: circumscribed circles do not meet. Written without sqrt of the distance.
+  // Far apart: circumscribed circles do not meet.
+  if (circles_apart(make_box_reach(a), make_box_reach(b))) return zero;
   const S rb2 = bhl * bhl + bhw * bhw;
-  const S reach2 = ahl * ahl + ahw * ahw + rb2;
-  const S dist2 = dx * dx + dy * dy;
-  // (ra + rb)^2 <= 2 (ra^2 + rb^2): a cheap, conservative first test.
-  if (dist2 >= reach2 + reach2) return zero;
 
   // b's centre (u, v) in a's frame.
   S ca, sa;

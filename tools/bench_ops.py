@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 from dataclasses import asdict, dataclass
@@ -91,9 +92,104 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
     return []
 
 
+def detection_scene(num_objects: int, num_boxes: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A detector's top-k in one Waymo frame: ``num_boxes`` detections jittered around
+    ``num_objects`` vehicles (4.5 x 2 x 1.6 m) and pedestrians (0.8 x 0.8 x 1.8 m) within
+    +-75 m, with scores that are high near a few objects and low elsewhere. Returns
+    (detections [num_boxes, 7], scores [num_boxes], objects [num_objects, 7])."""
+    g = generator
+    is_vehicle = torch.rand(num_objects, generator=g) < 0.6
+    size = torch.where(is_vehicle[:, None], torch.tensor([4.5, 2.0, 1.6]), torch.tensor([0.8, 0.8, 1.8]))
+    size = size * (0.85 + 0.3 * torch.rand(num_objects, 3, generator=g))
+    centre = (torch.rand(num_objects, 2, generator=g) * 2 - 1) * 75.0
+    z = size[:, 2:3] / 2 - 1.8
+    heading = (torch.rand(num_objects, 1, generator=g) * 2 - 1) * math.pi
+    objects = torch.cat([centre, z, size, heading], dim=1)
+    owner = torch.randint(0, num_objects, (num_boxes,), generator=g)
+    det = objects[owner].clone()
+    # Duplicates around each object as a dense head produces them: most overlap their
+    # object by IoU 0.5-0.9, some less.
+    det[:, 0:2] += 0.05 * det[:, 3:4] * torch.randn(num_boxes, 2, generator=g)
+    det[:, 2] += 0.05 * torch.randn(num_boxes, generator=g)
+    det[:, 3:6] *= (1 + 0.05 * torch.randn(num_boxes, 3, generator=g)).clamp(min=0.5)
+    det[:, 6] += 0.05 * torch.randn(num_boxes, generator=g)
+    scores = torch.rand(num_objects, generator=g)[owner] * torch.rand(num_boxes, generator=g)
+    return det, scores, objects
+
+
+def lidar_points(objects: torch.Tensor, num_points: int, generator: torch.Generator) -> torch.Tensor:
+    """``[num_points, 3]``: three quarters spread over the +-75 m scene near the ground, a
+    quarter on the objects (as a LiDAR sees them)."""
+    g = generator
+    spread = num_points - num_points // 4
+    ground = torch.cat([(torch.rand(spread, 2, generator=g) * 2 - 1) * 75.0,
+                        torch.rand(spread, 1, generator=g) * 4 - 2.5], dim=1)
+    host = objects[torch.randint(0, objects.shape[0], (num_points - spread,), generator=g)]
+    local = (torch.rand(num_points - spread, 3, generator=g) - 0.5) * host[:, 3:6]
+    c, s = torch.cos(host[:, 6]), torch.sin(host[:, 6])
+    on_objects = torch.stack([host[:, 0] + local[:, 0] * c - local[:, 1] * s,
+                              host[:, 1] + local[:, 0] * s + local[:, 1] * c,
+                              host[:, 2] + local[:, 2]], dim=1)
+    return torch.cat([ground, on_objects])
+
+
+def dense_points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """What a user writes in torch: every point against every box in float32, in chunks
+    of about 4M pairs, then the first box that contains the point."""
+    result = torch.full((points.shape[0],), -1, dtype=torch.int64, device=points.device)
+    cos, sin = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
+    step = max(1, (1 << 22) // max(boxes.shape[0], 1))
+    for start in range(0, points.shape[0], step):
+        p = points[start:start + step]
+        d = p[:, None, :] - boxes[None, :, :3]
+        u = d[..., 0] * cos + d[..., 1] * sin
+        v = d[..., 1] * cos - d[..., 0] * sin
+        inside = (u.abs() < boxes[:, 3] / 2) & (v.abs() < boxes[:, 4] / 2) & (d[..., 2].abs() < boxes[:, 5] / 2)
+        first = inside.to(torch.uint8).argmax(dim=1)
+        result[start:start + step] = torch.where(inside.any(dim=1), first, -1)
+    return result
+
+
 def geometry_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
-    """box_iou, nms_rotated and points_in_boxes (owned by the geometry-ops work)."""
-    return []
+    """box_iou, nms_rotated and points_in_boxes (owned by the geometry-ops work).
+
+    Peers: the package's pure-torch references for IoU and NMS (float64 polygons, with the
+    same far-apart rejection; the NMS reference is the greedy loop with IoU computed
+    lazily), and a dense float32 torch test for points in boxes.
+    """
+    from pillar_ext.reference import box_iou_reference, nms_rotated_reference
+
+    num_boxes, num_objects = max(64, round(4096 * scale)), max(4, round(200 * scale))
+    num_points = max(1000, round(180_000 * scale))
+    g = torch.Generator().manual_seed(1)
+    scenes = [detection_scene(num_objects, num_boxes, g) for _ in range(sets)]
+    scenes = [tuple(t.to(device) for t in scene) for scene in scenes]
+    points = [lidar_points(scene[2].cpu(), num_points, g).to(device) for scene in scenes]
+    threshold = 0.7  # the paper's vehicle threshold
+    cases = [
+        Case("nms_rotated 3d", f"{num_boxes} boxes, {num_objects} objects",
+             lambda k: pillar_ext.nms_rotated(scenes[k][0], scenes[k][1], threshold, "3d"),
+             lambda k: nms_rotated_reference(scenes[k][0], scenes[k][1], threshold, "3d"),
+             "reference greedy (torch)"),
+        Case("batched_nms_rotated bev", f"{num_boxes} boxes, 3 labels",
+             lambda k: pillar_ext.batched_nms_rotated(scenes[k][0], scenes[k][1], scenes[k][1].mul(3).long(), threshold, "bev"),
+             lambda k: nms_rotated_reference(scenes[k][0], scenes[k][1], threshold, "bev", scenes[k][1].mul(3).long()),
+             "reference greedy (torch)"),
+    ]
+    for iou_type, fn in (("bev", pillar_ext.box_iou_bev), ("3d", pillar_ext.box_iou_3d)):
+        cases.append(Case(
+            f"box_iou_{iou_type}", f"{num_boxes} x {num_objects} boxes",
+            lambda k, fn=fn: fn(scenes[k][0], scenes[k][2]),
+            lambda k, t=iou_type: box_iou_reference(scenes[k][0], scenes[k][2], t),
+            "reference (torch)",
+            bytes_moved=(num_boxes + num_objects) * 7 * 4 + num_boxes * num_objects * 4))
+    cases.append(Case(
+        "points_in_boxes", f"{num_points} points x {num_objects} boxes",
+        lambda k: pillar_ext.points_in_boxes(points[k], scenes[k][2]),
+        lambda k: dense_points_in_boxes(points[k], scenes[k][2]),
+        "dense float32 (torch)",
+        bytes_moved=num_points * (3 * 4 + 8) + num_objects * 7 * 4))
+    return cases
 
 
 def run(device: torch.device, scale: float, sets: int, warmup: int, reps: int) -> tuple[list[Row], float | None]:

@@ -25,7 +25,14 @@ template <typename T>
 std::vector<int64_t> greedy_nms(const T* sorted_boxes, const int64_t* sorted_labels, int64_t n,
                                 geometry::IouType type, double iou_threshold, int64_t max_output) {
   std::vector<geometry::Box<T>> boxes(n);
-  for (int64_t i = 0; i < n; ++i) boxes[i] = geometry::load_box(sorted_boxes + 7 * i);
+  std::vector<geometry::BoxReach<T>> reach(n);
+  for (int64_t i = 0; i < n; ++i) {
+    boxes[i] = geometry::load_box(sorted_boxes + 7 * i);
+    reach[i] = geometry::make_box_reach(boxes[i]);
+  }
+  // Far-apart pairs have IoU 0, which suppresses only under a negative threshold; skipping
+  // them with the geometry's own first test changes no result.
+  const bool skip_far = iou_threshold >= 0;
   std::vector<uint8_t> removed(n, 0);
   std::vector<int64_t> kept;  // positions in the sorted order
   for (int64_t i = 0; i < n; ++i) {
@@ -33,10 +40,12 @@ std::vector<int64_t> greedy_nms(const T* sorted_boxes, const int64_t* sorted_lab
     kept.push_back(i);
     if (max_output >= 0 && static_cast<int64_t>(kept.size()) >= max_output) break;
     const geometry::Box<T> box = boxes[i];
+    const geometry::BoxReach<T> box_reach = reach[i];
     const int64_t label = sorted_labels ? sorted_labels[i] : 0;
     at::parallel_for(i + 1, n, kBoxesPerTask, [&](int64_t begin, int64_t end) {
       for (int64_t j = begin; j < end; ++j) {
         if (removed[j] || (sorted_labels && sorted_labels[j] != label)) continue;
+        if (skip_far && geometry::circles_apart(box_reach, reach[j])) continue;
         const T iou = geometry::box_iou(box, boxes[j], type);
         if (static_cast<double>(iou) > iou_threshold) removed[j] = 1;
       }

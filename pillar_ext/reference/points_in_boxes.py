@@ -14,7 +14,8 @@ def points_in_boxes_reference(
 
     ``points [N, >=3]`` (x, y, z first), ``boxes [M, 7]`` (x, y, z, l, w, h, heading). A point
     is inside when its coordinates in the box frame satisfy |u| < l/2, |v| < w/2 and (unless
-    ``bev_only``) |z - z_c| < h/2. Computed in float64.
+    ``bev_only``) |z - z_c| < h/2. Boxes with a non-positive size or a non-finite value
+    contain nothing. Computed in float64.
     """
     n, m = points.shape[0], boxes.shape[0]
     result = torch.full((n,), -1, dtype=torch.int64, device=points.device)
@@ -22,6 +23,7 @@ def points_in_boxes_reference(
         return result
     p = points[:, :3].double()
     bx = boxes.double()
+    valid = torch.isfinite(bx).all(dim=1) & (bx[:, 3:6] > 0).all(dim=1)
     cos, sin = torch.cos(bx[:, 6]), torch.sin(bx[:, 6])
     step = max(1, _CHUNK // m)
     for start in range(0, n, step):
@@ -30,7 +32,7 @@ def points_in_boxes_reference(
         dy = q[:, None, 1] - bx[None, :, 1]
         u = dx * cos + dy * sin
         v = -dx * sin + dy * cos
-        inside = (u.abs() < bx[:, 3] / 2) & (v.abs() < bx[:, 4] / 2)
+        inside = (u.abs() < bx[:, 3] / 2) & (v.abs() < bx[:, 4] / 2) & valid
         if not bev_only:
             inside &= (q[:, None, 2] - bx[None, :, 2]).abs() < bx[:, 5] / 2
         first = inside.to(torch.uint8).argmax(dim=1)  # first True, 0 when none
