@@ -435,6 +435,9 @@ template <typename T>
 PILLAR_HOST_DEVICE PILLAR_INLINE T box_iou(const Box<T>& first, const Box<T>& second, IouType type) {
   using S = Strict<T>;
   const S zero(T(0)), half(T(0.5));
+  // Far apart (most pairs of a scene): 0 before anything else. NaN boxes fail this test and
+  // are caught by the next one.
+  if (circles_apart(make_box_reach(first), make_box_reach(second))) return T(0);
   if (!box_is_valid(first) || !box_is_valid(second)) return T(0);
   const bool swap = box_precedes(second, first);
   const Box<T>& a = swap ? second : first;

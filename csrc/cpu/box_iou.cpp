@@ -9,9 +9,9 @@
 namespace pillar {
 namespace {
 
-// A geometry-heavy pair (a rotated-rectangle clip) costs about a microsecond, a rejected
-// one a few nanoseconds: a few thousand pairs make a worthwhile task either way.
-constexpr int64_t kPairsPerTask = 2048;
+// An overlapping pair (two rectangle clips) costs about 0.25 us, a far-apart one about
+// 20 ns: 16K pairs make a task of 0.3-4 ms, well above the cost of waking a thread.
+constexpr int64_t kPairsPerTask = 16384;
 
 template <typename T>
 void box_iou_kernel(const T* a, const T* b, int64_t n, int64_t m, geometry::IouType type,

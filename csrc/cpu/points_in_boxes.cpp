@@ -3,6 +3,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <vector>
 
 #include "../box_geometry.h"
@@ -11,15 +12,16 @@
 namespace pillar {
 namespace {
 
-// Points per task: each tests up to M boxes at a few nanoseconds a box.
-constexpr int64_t kPointsPerTask = 1024;
+// Point-box tests per task (a few nanoseconds each): about 0.5 ms of work.
+constexpr int64_t kTestsPerTask = 1 << 17;
 
 template <typename T>
 void points_in_boxes_kernel(const T* points, int64_t n, const T* boxes, int64_t m, bool bev_only,
                             int64_t* out) {
   std::vector<geometry::BoxFrame<T>> frames(m);
   for (int64_t j = 0; j < m; ++j) frames[j] = geometry::make_box_frame(geometry::load_box(boxes + 7 * j));
-  at::parallel_for(0, n, kPointsPerTask, [&](int64_t begin, int64_t end) {
+  const int64_t points_per_task = std::max<int64_t>(1, kTestsPerTask / m);
+  at::parallel_for(0, n, points_per_task, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
       const T px = points[3 * i], py = points[3 * i + 1], pz = points[3 * i + 2];
       int64_t found = -1;
