@@ -112,7 +112,8 @@ PILLAR_HOST_DEVICE PILLAR_INLINE double sqrt_rn(double a) {
 template <typename T>
 struct Strict {
   T v;
-  PILLAR_HOST_DEVICE PILLAR_INLINE Strict() : v(0) {}
+  // Trivial, so that vertex arrays are not zero-filled on every call.
+  Strict() = default;
   PILLAR_HOST_DEVICE PILLAR_INLINE explicit Strict(T value) : v(value) {}
 };
 
