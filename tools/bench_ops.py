@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import time
 from dataclasses import asdict, dataclass
@@ -103,7 +102,7 @@ def detection_scene(num_objects: int, num_boxes: int, generator: torch.Generator
     size = size * (0.85 + 0.3 * torch.rand(num_objects, 3, generator=g))
     centre = (torch.rand(num_objects, 2, generator=g) * 2 - 1) * 75.0
     z = size[:, 2:3] / 2 - 1.8
-    heading = (torch.rand(num_objects, 1, generator=g) * 2 - 1) * math.pi
+    heading = (torch.rand(num_objects, 1, generator=g) * 2 - 1) * torch.pi
     objects = torch.cat([centre, z, size, heading], dim=1)
     owner = torch.randint(0, num_objects, (num_boxes,), generator=g)
     det = objects[owner].clone()

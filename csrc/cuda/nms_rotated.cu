@@ -8,8 +8,8 @@
 //   3. Resolve kernel, one thread block: walks the 64-box column blocks in order; for each,
 //      the 'removed' word is final, so one thread resolves the block's own 64 boxes
 //      serially in a register from the diagonal words, and then all threads OR the rows of
-//      the boxes it kept into the shared 'removed' bitset of the later blocks. It writes the
-//      kept indices and their count.
+//      the boxes it kept into the shared 'removed' bitset of the later blocks (one word per
+//      thread). It writes the kept indices and their count.
 //   4. Only the count is copied to the host, to size the result.
 // The IoU is the shared geometry of box_geometry.h, compared as `double(iou) > threshold`,
 // exactly as on the CPU, so both devices keep the same boxes.
@@ -30,6 +30,9 @@ namespace pillar {
 namespace {
 
 constexpr int kBlockBoxes = 64;  // boxes per mask word
+// Threads of the single-block resolve kernel: enough to OR a block's kept rows into all
+// later blocks in one or two rounds at N = 4,096 (64 blocks).
+constexpr int kResolveThreads = 512;
 // The resolve kernel keeps one 'removed' word per column block in shared memory; with the
 // 48 KiB every GPU offers without opting in, that bounds N. (The mask itself needs
 // N^2 / 8 bytes, 18 GiB at that bound: reduce detections with a score threshold or top-k.)
@@ -70,10 +73,13 @@ __global__ void nms_mask_kernel(const T* __restrict__ boxes, const int64_t* __re
 __global__ void nms_resolve_kernel(const uint64_t* __restrict__ mask, int64_t n, int64_t col_blocks,
                                    const int64_t* __restrict__ order, int64_t max_output,
                                    int64_t* __restrict__ keep, int64_t* __restrict__ count) {
-  extern __shared__ uint64_t removed[];  // [col_blocks]: bit r of word c: box 64c + r removed
+  // removed[c], bit r: box 64 c + r (sorted order) is suppressed. unsigned long long for
+  // atomicOr.
+  extern __shared__ unsigned long long removed[];
   __shared__ uint64_t diagonal[kBlockBoxes];
   __shared__ int64_t block_order[kBlockBoxes];
-  __shared__ uint64_t kept_word;
+  __shared__ int kept_rows[kBlockBoxes];
+  __shared__ int kept_here;
   __shared__ int64_t kept;
   const int t = threadIdx.x;
   for (int64_t c = t; c < col_blocks; c += blockDim.x) removed[c] = 0;
@@ -89,32 +95,31 @@ __global__ void nms_resolve_kernel(const uint64_t* __restrict__ mask, int64_t n,
     }
     __syncthreads();
     if (t == 0) {
-      // 'removed' of this block is final: every earlier block has been ORed in.
+      // removed[b] is final: every earlier block has been ORed in. Resolve this block's
+      // boxes in score order, in a register.
       uint64_t gone = removed[b];
-      uint64_t mine = 0;
       int64_t k = kept;
+      int here = 0;
       for (int r = 0; r < rows; ++r) {
         if ((gone >> r) & 1ull) continue;
         if (max_output >= 0 && k >= max_output) break;
-        mine |= 1ull << r;
+        kept_rows[here++] = r;
         keep[k++] = block_order[r];
         gone |= diagonal[r];
       }
-      kept_word = mine;
+      kept_here = here;
       kept = k;
     }
     __syncthreads();
-    const uint64_t mine = kept_word;
     if (max_output >= 0 && kept >= max_output) break;  // the same for every thread
-    if (mine != 0) {
-      for (int64_t c = b + 1 + t; c < col_blocks; c += blockDim.x) {
-        uint64_t acc = 0;
-        for (uint64_t bits = mine; bits != 0; bits &= bits - 1) {
-          const int r = __ffsll(static_cast<long long>(bits)) - 1;
-          acc |= mask[(start + r) * col_blocks + c];
-        }
-        removed[c] |= acc;
-      }
+    // OR the kept boxes' rows into the later blocks: one (kept box, later block) word per
+    // thread, so that the loads are issued together (and coalesced along a row).
+    const int later = static_cast<int>(col_blocks - b - 1);
+    const int words = kept_here * later;
+    for (int w = t; w < words; w += blockDim.x) {
+      const int r = kept_rows[w / later];
+      const int64_t c = b + 1 + w % later;
+      atomicOr(&removed[c], static_cast<unsigned long long>(mask[(start + r) * col_blocks + c]));
     }
     __syncthreads();
   }
@@ -153,8 +158,7 @@ at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
         sorted_boxes.data_ptr<scalar_t>(), labels_ptr, n, col_blocks, type, iou_threshold, mask_ptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
-  const int threads = static_cast<int>(std::min<int64_t>(1024, std::max<int64_t>(kBlockBoxes, (col_blocks + 31) / 32 * 32)));
-  nms_resolve_kernel<<<1, threads, col_blocks * sizeof(uint64_t), stream>>>(
+  nms_resolve_kernel<<<1, kResolveThreads, col_blocks * sizeof(unsigned long long), stream>>>(
       mask_ptr, n, col_blocks, order.data_ptr<int64_t>(), max_output, keep.data_ptr<int64_t>(),
       count.data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
