@@ -41,6 +41,8 @@ target_compile_definitions(pillar_ext PRIVATE PILLAR_EXT_NO_PYTHON
 if(PILLAR_EXT_WITH_CUDA)
   target_compile_definitions(pillar_ext PRIVATE PILLAR_EXT_WITH_CUDA)
 endif()
+# Host code must not fuse multiply-adds (bit-identical CPU and CUDA geometry; see setup.py).
+target_compile_options(pillar_ext PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-ffp-contract=off>)
 target_link_libraries(pillar_ext PRIVATE ${TORCH_LIBRARIES})
 if(OpenMP_CXX_FOUND)
   target_link_libraries(pillar_ext PRIVATE OpenMP::OpenMP_CXX)

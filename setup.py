@@ -63,7 +63,10 @@ def extension():
     with_cuda = cuda_wanted()
     sources = ["csrc/ops.cpp"] + sorted(glob.glob("csrc/cpu/*.cpp"))
     opt = ["-O0", "-g"] if debug else ["-O3"]
-    cxx = opt + [f'-DPILLAR_EXT_TORCH_VERSION="{torch.__version__}"']
+    # No fused multiply-adds on the host: the CPU geometry kernels must round exactly as the
+    # CUDA ones (which use explicit round-to-nearest intrinsics), also with -march=native or
+    # on aarch64, where GCC would otherwise contract a * b + c.
+    cxx = opt + ["-ffp-contract=off", f'-DPILLAR_EXT_TORCH_VERSION="{torch.__version__}"']
     link = []
     if torch.backends.openmp.is_available() and os.name != "nt":
         # at::parallel_for is a header template: our translation units must be built
