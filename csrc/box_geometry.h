@@ -29,7 +29,7 @@
 
 #include "common.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace geometry {
 
 // ---------------------------------------------------------------------------------------
@@ -519,4 +519,4 @@ PILLAR_HOST_DEVICE PILLAR_INLINE bool point_in_box(const BoxFrame<T>& f, T px, T
 }
 
 }  // namespace geometry
-}  // namespace pillar
+}  // namespace pillar_ext

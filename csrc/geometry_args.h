@@ -9,7 +9,7 @@
 
 #include "box_geometry.h"
 
-namespace pillar {
+namespace pillar_ext {
 
 // boxes must be [K, 7] float32 / float64 on `device`.
 inline void check_boxes(const at::Tensor& boxes, const char* name, c10::DeviceType device) {
@@ -80,4 +80,4 @@ inline void check_points_in_boxes_args(const at::Tensor& points, const at::Tenso
               points.device(), " and ", boxes.device());
 }
 
-}  // namespace pillar
+}  // namespace pillar_ext

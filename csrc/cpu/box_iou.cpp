@@ -6,7 +6,7 @@
 #include "../box_geometry.h"
 #include "../geometry_args.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace {
 
 // An overlapping pair (two rectangle clips) costs about 0.25 us, a far-apart one about
@@ -45,4 +45,4 @@ at::Tensor box_iou_cpu(const at::Tensor& a, const at::Tensor& b, c10::string_vie
 
 TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) { m.impl("box_iou", &box_iou_cpu); }
 
-}  // namespace pillar
+}  // namespace pillar_ext

@@ -14,7 +14,7 @@
 #include "../box_geometry.h"
 #include "../geometry_args.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace {
 
 // Later boxes tested against one kept box per task. Most pairs are rejected by the bounding
@@ -84,4 +84,4 @@ at::Tensor nms_rotated_cpu(const at::Tensor& boxes, const at::Tensor& scores,
 
 TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) { m.impl("nms_rotated", &nms_rotated_cpu); }
 
-}  // namespace pillar
+}  // namespace pillar_ext

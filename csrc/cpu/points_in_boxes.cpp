@@ -9,7 +9,7 @@
 #include "../box_geometry.h"
 #include "../geometry_args.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace {
 
 // Point-box tests per task (a few nanoseconds each): about 0.5 ms of work.
@@ -53,4 +53,4 @@ at::Tensor points_in_boxes_cpu(const at::Tensor& points, const at::Tensor& boxes
 
 TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) { m.impl("points_in_boxes", &points_in_boxes_cpu); }
 
-}  // namespace pillar
+}  // namespace pillar_ext

@@ -11,7 +11,7 @@
 #include "../box_geometry.h"
 #include "../geometry_args.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace {
 
 constexpr int kThreads = 256;
@@ -54,4 +54,4 @@ at::Tensor box_iou_cuda(const at::Tensor& a, const at::Tensor& b, c10::string_vi
 
 TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) { m.impl("box_iou", &box_iou_cuda); }
 
-}  // namespace pillar
+}  // namespace pillar_ext

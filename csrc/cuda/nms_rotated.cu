@@ -26,7 +26,7 @@
 #include "../box_geometry.h"
 #include "../geometry_args.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace {
 
 constexpr int kBlockBoxes = 64;  // boxes per mask word
@@ -171,4 +171,4 @@ at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
 
 TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) { m.impl("nms_rotated", &nms_rotated_cuda); }
 
-}  // namespace pillar
+}  // namespace pillar_ext

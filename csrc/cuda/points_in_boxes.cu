@@ -14,7 +14,7 @@
 #include "../box_geometry.h"
 #include "../geometry_args.h"
 
-namespace pillar {
+namespace pillar_ext {
 namespace {
 
 constexpr int kThreads = 256;  // points per block, and boxes per shared-memory tile
@@ -73,4 +73,4 @@ at::Tensor points_in_boxes_cuda(const at::Tensor& points, const at::Tensor& boxe
 
 TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) { m.impl("points_in_boxes", &points_in_boxes_cuda); }
 
-}  // namespace pillar
+}  // namespace pillar_ext
