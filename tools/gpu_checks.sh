@@ -7,6 +7,8 @@
 #   bash tools/gpu_checks.sh tests bench_ops # only some steps (build always runs first)
 #
 # Steps: tests, bench_ops, bench_model, train (a short synthetic_full run; see TRAIN_ARGS).
+# Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
+# whole lease; what a step printed before it was stopped is still in $OUT.
 # Wheels for test-only packages missing on the machine may be carried in .whl/.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -40,17 +42,17 @@ python3 -c "import pillar_ext; print(pillar_ext.compiled_ops_status())" | tee -a
 
 if want tests; then
   step "CUDA tests"
-  python3 -m pytest -q -rs -m cuda tests 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
+  timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda tests 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_ops; then
   step "op benchmarks"
-  python3 tools/bench_ops.py --device cuda --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_ops.py --device cuda --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then
   step "model benchmarks"
-  python3 tools/bench_model.py --device cuda --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want train; then
