@@ -52,7 +52,7 @@ if want bench_ops; then
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then
   step "model benchmarks"
-  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want train; then
