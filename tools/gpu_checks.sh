@@ -47,7 +47,7 @@ if want tests; then
 fi
 if want bench_ops; then
   step "op benchmarks"
-  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_ops.py --device cuda --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then

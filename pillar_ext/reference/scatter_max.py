@@ -30,8 +30,8 @@ def scatter_max_reference(
         peak = peak.scatter_reduce(0, seg2d, src, "amax", include_self=True)
         # NaN wins a segment if any of its rows is NaN; amax propagates NaN on every backend,
         # but make it explicit rather than rely on it.
-        has_nan = torch.zeros((num_segments + 1, c), dtype=torch.bool, device=src.device)
-        has_nan = has_nan.scatter_reduce(0, seg2d, src.isnan(), "amax", include_self=True)
+        has_nan = torch.zeros((num_segments + 1, c), dtype=torch.float32, device=src.device)
+        has_nan = has_nan.scatter_reduce(0, seg2d, src.isnan().float(), "amax", include_self=True) > 0
         peak = torch.where(has_nan, torch.full_like(peak, float("nan")), peak)
         at_peak = peak.gather(0, seg2d)
         wins = (src == at_peak) | (src.isnan() & at_peak.isnan())
