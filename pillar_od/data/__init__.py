@@ -1,6 +1,8 @@
 """Datasets, the frame containers they yield, batching and augmentation."""
 
+from .custom import CustomDataset
 from .dataset import FrameDataset, Transform
+from .errors import DataError
 from .frame import (
     LEVEL_1,
     LEVEL_2,
@@ -14,6 +16,8 @@ from .frame import (
     Frame,
     collate,
 )
+from .kitti import KittiDataset
+from .waymo import WaymoDataset
 
 __all__ = [
     "LEVEL_1",
@@ -25,8 +29,12 @@ __all__ = [
     "TYPE_SIGN",
     "TYPE_VEHICLE",
     "Batch",
+    "CustomDataset",
+    "DataError",
     "Frame",
     "FrameDataset",
+    "KittiDataset",
     "Transform",
+    "WaymoDataset",
     "collate",
 ]
