@@ -9,6 +9,7 @@
 # Steps: tests, bench_ops, bench_model, train (a short synthetic_full run; see TRAIN_ARGS).
 # Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
+# PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 copies the built one to $OUT.
 # Wheels for test-only packages missing on the machine may be carried in .whl/.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -31,13 +32,20 @@ step "machine"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.mem --format=csv | tee "$OUT/gpu.txt"
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, torch.cuda.get_device_name())" | tee -a "$OUT/gpu.txt"
 
-step "build (TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:=9.0})"
-if ! TORCH_CUDA_ARCH_LIST=$TORCH_CUDA_ARCH_LIST PILLAR_EXT_WITH_CUDA=1 MAX_JOBS=${MAX_JOBS:-16} \
-  python3 setup.py build_ext --inplace >"$OUT/build.log" 2>&1; then
-  tail -60 "$OUT/build.log"
-  exit 1
+if [ "${PREBUILT:-0}" = 1 ]; then
+  # A library built by an earlier call on the same kind of machine, carried back in (saves
+  # the build's minutes of a short lease).
+  step "prebuilt library: $(ls pillar_ext/_C*.so)"
+else
+  step "build (TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:=9.0})"
+  if ! TORCH_CUDA_ARCH_LIST=$TORCH_CUDA_ARCH_LIST PILLAR_EXT_WITH_CUDA=1 MAX_JOBS=${MAX_JOBS:-16} \
+    python3 setup.py build_ext --inplace >"$OUT/build.log" 2>&1; then
+    tail -60 "$OUT/build.log"
+    exit 1
+  fi
+  grep -iE "warning|registers|spill" "$OUT/build.log" | head -20
+  [ "${KEEP_LIB:-0}" = 1 ] && cp pillar_ext/_C*.so "$OUT/"
 fi
-grep -iE "warning|registers|spill" "$OUT/build.log" | head -20
 python3 -c "import pillar_ext; print(pillar_ext.compiled_ops_status())" | tee -a "$OUT/gpu.txt"
 
 if want tests; then
@@ -58,8 +66,13 @@ fi
 if want train; then
   step "synthetic_full training: ${TRAIN_ARGS:=--config configs/synthetic_full.yaml}"
   # shellcheck disable=SC2086
-  python3 tools/train.py $TRAIN_ARGS 2>&1 | tee "$OUT/train.log" | grep -v "it/s\]$" | tail -80
+  python3 tools/train.py --out runs/gpu $TRAIN_ARGS 2>&1 | tee "$OUT/train.log" | grep -v "it/s\]$" | tail -80
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  # What docs/results.md quotes: the table, the metrics, the log and one picture (the
+  # checkpoint stays on the machine: it is larger than what a lease sends back).
+  mkdir -p "$OUT/run"
+  cp runs/gpu/metrics.json runs/gpu/table.txt runs/gpu/log.jsonl runs/gpu/config.yaml "$OUT/run/" 2>/dev/null
+  cp "$(ls runs/gpu/bev_*.png 2>/dev/null | head -1)" "$OUT/run/" 2>/dev/null
 fi
 step "done (status $status)"
 exit $status
