@@ -16,9 +16,8 @@ model:
     shape: [500, 440]               # rows (y) x columns (x): 0.16 m cells
   cylindrical: {z_range: [-3.0, 1.0], z_bins: 40}
 data:
-  dataset: kitti
+  dataset: kitti                    # data.kitti.roots defaults to [data/kitti]
   kitti:
-    roots: [data/kitti]
     class_map: {Car: 1, Pedestrian: 2, Cyclist: 4}
 train:
   epochs: 80

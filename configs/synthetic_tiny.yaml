@@ -27,9 +27,9 @@ data:
   num_workers: 1
 train:
   batch_size: 1
-  steps: 3000
-  warmup_steps: 150
+  steps: 4000
+  warmup_steps: 200
   ema_decay: 0.99
   cpu_threads: 1
   checkpoint_every: 500
-  max_minutes: 12
+  max_minutes: 13

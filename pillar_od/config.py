@@ -25,6 +25,7 @@ import yaml
 
 from .configtools import ConfigError, apply_overrides, merge_overrides, read_yaml, to_dict
 from .data.frame import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
+from .data.sources import CustomSource, KittiSource, WaymoSource
 from .data.synthetic import SyntheticConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -324,8 +325,13 @@ class AugmentConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    dataset: Literal["synthetic"] = "synthetic"
+    """The dataset (its own section holds its options), splits, augmentation and loading."""
+
+    dataset: Literal["synthetic", "kitti", "waymo", "custom"] = "synthetic"
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    kitti: KittiSource = field(default_factory=KittiSource)
+    waymo: WaymoSource = field(default_factory=WaymoSource)
+    custom: CustomSource = field(default_factory=CustomSource)
     train_split: str = "train"
     val_split: str = "val"
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -405,10 +411,17 @@ class Config:
     def validate(self):
         if not self.name or "/" in self.name or self.name.startswith("."):
             raise ValueError(f"name must be a plain directory name, got {self.name!r}")
-        if self.model.point_features != 2 and self.data.dataset == "synthetic":
+        # Point features after x, y, z that each dataset yields.
+        features = {
+            "synthetic": 2,  # intensity, elongation
+            "kitti": 1,  # reflectance
+            "waymo": 2,  # intensity, elongation
+            "custom": len(self.data.custom.point_features),
+        }[self.data.dataset]
+        if self.model.point_features != features:
             raise ValueError(
-                f"model.point_features is {self.model.point_features} but the synthetic dataset "
-                "yields 2 features (intensity, elongation)"
+                f"model.point_features is {self.model.point_features} but the {self.data.dataset} dataset "
+                f"yields {features} point feature(s) after x, y, z"
             )
 
 

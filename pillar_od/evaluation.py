@@ -22,7 +22,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from .config import Config
 from .data.frame import Frame, collate
+from .data.kitti import KITTI_EVAL_NAMES, evaluate_kitti_frames, is_kitti_frame
 from .decode import Detections, decode_output
+from .eval.kitti import format_kitti_table
 from .eval.report import waymo_report
 from .eval.waymo import ground_truth_from_frames, predictions_from_detections
 from .visualize import render_bev
@@ -86,8 +88,15 @@ def run_detector(
     return seen, detections
 
 
-def draw_frames(frames: list[Frame], detections: list[Detections], config: Config, out_dir: Path) -> list[Path]:
-    """BEV pictures of ``frames`` with ground truth and predicted boxes."""
+# Predictions drawn in the validation pictures: the evaluator scores all of them (up to
+# decode.max_boxes), but drawing the low-score tail buries the picture in boxes.
+PICTURE_MIN_SCORE = 0.3
+
+
+def draw_frames(frames: list[Frame], detections: list[Detections], config: Config, out_dir: Path,
+                min_score: float = PICTURE_MIN_SCORE) -> list[Path]:
+    """BEV pictures of ``frames`` with ground truth and the predicted boxes scoring at least
+    ``min_score``."""
     grid = config.model.grid
     paths = []
     for frame, result in zip(frames, detections):
@@ -95,7 +104,7 @@ def draw_frames(frames: list[Frame], detections: list[Detections], config: Confi
         render_bev(
             frame.points,
             frame.boxes,
-            result.boxes,
+            result.boxes[result.scores >= min_score],
             x_range=grid.x_range,
             y_range=grid.y_range,
             pixels_per_metre=max(4.0, 1024 / (grid.x_range[1] - grid.x_range[0])),
@@ -131,13 +140,20 @@ def evaluate_detector(
     classes = [c.name.upper() for c in config.model.classes]
     report = waymo_report(gt, pred, ("bev", "3d"), classes=classes)
     metrics = {box_type: result.to_dict() for box_type, result in report.results.items()}
-    result = EvalResult(metrics=metrics, table=report.table, detections=detections, frame_ids=[f.frame_id for f in seen])
+    table = report.table
+    if seen and all(is_kitti_frame(f) for f in seen):
+        # KITTI frames are also scored as KITTI scores them (AP_R40, easy / moderate / hard).
+        kitti_classes = [KITTI_EVAL_NAMES[c.type_id] for c in config.model.classes if c.type_id in KITTI_EVAL_NAMES]
+        kitti = evaluate_kitti_frames(seen, [(d.boxes, d.scores, d.labels) for d in detections], classes=kitti_classes)
+        metrics["kitti"] = kitti.to_dict()
+        table += "\nKITTI\n" + format_kitti_table(kitti)
+    result = EvalResult(metrics=metrics, table=table, detections=detections, frame_ids=[f.frame_id for f in seen])
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         record = {"step": step, **metrics} if step is not None else metrics
         (out_dir / "metrics.json").write_text(json.dumps(record, indent=1) + "\n")
-        (out_dir / "table.txt").write_text(report.table)
+        (out_dir / "table.txt").write_text(table)
         result.written += [out_dir / "metrics.json", out_dir / "table.txt"]
         if pictures:
             result.written += draw_frames(seen[:pictures], detections[:pictures], config, out_dir)

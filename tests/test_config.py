@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -45,13 +46,16 @@ def test_presets_hold_only_overrides_of_defaults(preset):
     resolved = config_to_dict(load_config(preset))
 
     def differs(section, base, path=""):
+        # Recurse into config sections (dataclasses) only: a mapping-valued field such as
+        # data.kitti.class_map is replaced whole by a preset, so it is compared whole.
         for key, value in section.items():
-            if isinstance(value, dict) and isinstance(base.get(key), dict) and "preset" not in value:
-                yield from differs(value, base[key], f"{path}{key}.")
+            field_value = getattr(base, key, None)
+            if isinstance(value, dict) and dataclasses.is_dataclass(field_value) and "preset" not in value:
+                yield from differs(value, field_value, f"{path}{key}.")
             else:
                 yield f"{path}{key}"
 
-    keys = list(differs(data, defaults))
+    keys = list(differs(data, Config()))
     assert keys
     def lookup(d, dotted):
         for part in dotted.split("."):

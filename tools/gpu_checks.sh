@@ -6,7 +6,8 @@
 #   bash tools/gpu_checks.sh                 # build + tests + benchmarks
 #   bash tools/gpu_checks.sh tests bench_ops # only some steps (build always runs first)
 #
-# Steps: tests, bench_ops, bench_model, train (a short synthetic_full run; see TRAIN_ARGS).
+# Steps: tests, bench_ops, bench_model, train (a short synthetic_full run; see TRAIN_ARGS),
+# headings (tools/compare_headings.py; see HEADING_ARGS).
 # Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
 # PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 copies the built one to $OUT.
@@ -73,6 +74,13 @@ if want train; then
   mkdir -p "$OUT/run"
   cp runs/gpu/metrics.json runs/gpu/table.txt runs/gpu/log.jsonl runs/gpu/config.yaml "$OUT/run/" 2>/dev/null
   cp "$(ls runs/gpu/bev_*.png 2>/dev/null | head -1)" "$OUT/run/" 2>/dev/null
+fi
+if want headings; then
+  step "heading forms: ${HEADING_ARGS:=--config configs/synthetic_full.yaml --max-minutes 2.3}"
+  # shellcheck disable=SC2086
+  python3 tools/compare_headings.py --out runs/headings $HEADING_ARGS 2>&1 | tee "$OUT/headings.log" | grep -v "it/s\]$" | tail -40
+  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  cp runs/headings/summary.json "$OUT/headings.json" 2>/dev/null
 fi
 step "done (status $status)"
 exit $status

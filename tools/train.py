@@ -299,7 +299,7 @@ def main(argv=None) -> int:
                     now = time.monotonic()
                     pace = (now - pace_start[0]) / max(step - pace_start[1], 1)
                     fits = min(configured_steps, step + int(0.97 * (tc.max_minutes * 60 - (now - started)) / pace))
-                    fits = max(int(broadcast_object(fits)), step + 1)
+                    fits = max(int(broadcast_object(fits)), step)  # never before the present step
                     if fits != total_steps:
                         if main_process and abs(fits - total_steps) > 0.02 * total_steps:
                             tqdm.write(f"{pace:.3f} s per step: the schedule now ends at step {fits} to fit "

@@ -3,16 +3,20 @@ objects, so training, evaluation and benchmarks build data the same way."""
 
 from __future__ import annotations
 
+from torch.utils.data import Dataset
+
 from ..config import AugmentConfig, DataConfig
 from .augment import Compose, PointJitter, RandomMirrorY, RandomRotation, RandomScaling, RandomTranslation
-from .dataset import FrameDataset, Transform
+from .dataset import Transform
 from .synthetic import SyntheticDataset
 
 
-def build_dataset(config: DataConfig, split: str) -> FrameDataset:
+def build_dataset(config: DataConfig, split: str) -> Dataset:
     """The frames of ``split`` (without augmentation; see :func:`build_augmentation`)."""
     if config.dataset == "synthetic":
         return SyntheticDataset(config.synthetic, split)
+    if config.dataset in ("kitti", "waymo", "custom"):
+        return getattr(config, config.dataset).build(split)
     raise ValueError(f"data.dataset {config.dataset!r} has no builder")
 
 

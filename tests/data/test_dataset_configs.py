@@ -1,0 +1,90 @@
+"""The real datasets in the run config: presets, building splits, KITTI scores in evaluation."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pillar_od.config import ConfigError, load_config
+from pillar_od.data import KittiDataset
+from pillar_od.data.build import build_dataset
+from pillar_od.evaluation import evaluate_detector
+from pillar_od.model import PillarOD
+from tests.data.test_custom import make_folder
+from tests.data.test_kitti import synthetic_kitti
+
+TINY = [
+    "model.grid.shape=[200,176]",
+    "model.cylindrical.z_bins=16",
+    "model.cylindrical.azimuth_bins=256",
+    "model.pointnet_channels=8",
+    "model.view_net.embed_channels=8",
+    "model.view_net.channels=8",
+    "model.view_net.upsample_channels=8",
+    "model.pointwise_channels=8",
+    "model.fusion_channels=8",
+    "model.backbone.layers=[1,1,1]",
+    "model.backbone.channels=[8,8,8]",
+    "model.backbone.upsample_channels=[8,8,8]",
+    "model.head.width=8",
+    "model.head.layers=1",
+]
+
+
+@pytest.mark.parametrize("preset, classes", [("kitti_car", ["vehicle"]), ("kitti_3class", ["vehicle", "pedestrian", "cyclist"])])
+def test_kitti_presets_cover_the_kitti_range(preset, classes):
+    config = load_config(preset)
+    assert [c.name for c in config.model.classes] == classes
+    grid = config.model.grid
+    assert (grid.x_range, grid.y_range) == ((0.0, 70.4), (-40.0, 40.0))
+    assert grid.shape == (500, 440), "0.16 m cells"
+    assert config.data.dataset == "kitti" and config.model.point_features == 1
+
+
+def test_kitti_preset_builds_the_real_frames(shared_data):
+    config = load_config("kitti_car", [f"data.kitti.roots=[{shared_data / 'kitti_reduced'}]"])
+    with pytest.warns(UserWarning, match="no .*ImageSets"):
+        dataset = build_dataset(config.data, "val")
+    assert isinstance(dataset, KittiDataset) and len(dataset) == 2
+    frame = dataset[0]
+    assert frame.points.shape[1] == 3 + config.model.point_features
+    assert frame.labels.tolist() == [1] * 6
+
+
+def preset(tmp_path, text: str):
+    path = tmp_path / "preset.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_point_feature_count_must_match_the_dataset(tmp_path):
+    with pytest.raises(ConfigError, match="model.point_features is 2 but the kitti dataset yields 1"):
+        load_config("kitti_car", ["model.point_features=2"])
+    with pytest.raises(ConfigError, match="model.point_features is 2 but the custom dataset yields 1"):
+        load_config(preset(tmp_path, "data: {dataset: custom}\n"))
+
+
+def test_custom_section_builds_and_checks_its_class_map(tmp_path):
+    make_folder(tmp_path)
+    (tmp_path / "splits").mkdir()
+    (tmp_path / "splits" / "train.txt").write_text("000\n001\n")
+    config = load_config(preset(tmp_path, f"""
+model: {{point_features: 1}}
+data:
+  dataset: custom
+  custom: {{root: {tmp_path}, class_map: {{car: 1, pedestrian: 2, dontcare: ignore}}}}
+"""))
+    assert len(build_dataset(config.data, "train")) == 2
+    with pytest.raises(ConfigError, match=r"data.custom: class_map\['car'\] must be a class id"):
+        load_config(None, ["data.custom.class_map={car: 9}"])
+
+
+def test_evaluation_scores_kitti_frames_the_kitti_way_too(tmp_path):
+    synthetic_kitti(tmp_path)
+    config = load_config("kitti_car", [f"data.kitti.roots=[{tmp_path}]", *TINY])
+    torch.manual_seed(0)
+    model = PillarOD(config.model)
+    result = evaluate_detector(model, build_dataset(config.data, "train"), config, torch.device("cpu"), out_dir=tmp_path / "eval")
+    assert "Car_bev/moderate_R40" in result.metrics["kitti"]
+    assert "KITTI" in result.table and "Car BEV" in result.table
+    assert "OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1" in result.metrics["bev"]
