@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from pillar_od.data.frame import LEVEL_1, TYPE_PEDESTRIAN, TYPE_VEHICLE, Frame
+from pillar_od.data.frame import LEVEL_1, TYPE_PEDESTRIAN, TYPE_VEHICLE, Batch, Frame, collate
 
 
 def box_surface_points(box: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
@@ -72,3 +72,11 @@ def make_frame(
         difficulty=torch.full((m,), LEVEL_1, dtype=torch.int64),
         frame_id=frame_id or f"scene_{seed}",
     )
+
+
+def batch_for(model_config, frames: list[Frame]) -> Batch:
+    """``frames`` (2 features a point) collated for a model reading ``point_features`` of
+    them: KITTI presets read one (reflectance), so the second is dropped."""
+    batch = collate(frames)
+    batch.points = batch.points[:, : 3 + model_config.point_features].contiguous()
+    return batch

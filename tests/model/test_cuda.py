@@ -7,12 +7,11 @@ import torch
 
 import pillar_od
 from pillar_od.config import CONFIG_DIR
-from pillar_od.data.frame import collate
 from pillar_od.model import PillarOD
 
 from ..tools import FAST_RUN, load_tool
 from .conftest import tiny_config
-from .scenes import make_frame
+from .scenes import batch_for, make_frame
 
 PRESETS = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 
@@ -24,7 +23,7 @@ def test_presets_on_cuda_match_the_cpu(preset, dtype):
     cfg = tiny_config(preset)
     torch.manual_seed(0)
     model = PillarOD(cfg.model).eval()
-    batch = collate([make_frame(0), make_frame(1)])
+    batch = batch_for(cfg.model, [make_frame(0), make_frame(1)])
     with torch.no_grad():
         expected = model(batch.points, batch.point_batch, 2)
         gpu = model.cuda().to(memory_format=torch.channels_last)

@@ -13,7 +13,7 @@ from pillar_od.model.heads import regression_channels
 from pillar_od.targets import assign_targets
 
 from .conftest import tiny_config
-from .scenes import make_frame
+from .scenes import batch_for, make_frame
 
 PRESETS = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 
@@ -26,7 +26,7 @@ def batch_of_two(num_pedestrians=1):
 def test_every_preset_gives_finite_maps_of_the_right_shape(preset):
     cfg = tiny_config(preset)
     model = PillarOD(cfg.model).to(memory_format=torch.channels_last)
-    batch = batch_of_two()
+    batch = batch_for(cfg.model, [make_frame(0, num_pedestrians=1), make_frame(1, num_pedestrians=1)])
     out = model(batch.points, batch.point_batch, batch.batch_size)
     stride = cfg.model.output_stride
     h, w = 32 // stride, 32 // stride
