@@ -6,10 +6,12 @@
 # waiting on each other can), one DataLoader worker generates the frames on the other (the
 # tiny sensor generates about 40 frames a second, so no cache is needed).
 #
-# Tuned for the budget, measured in docs/results.md: batch 1 (twice the updates of batch 2
-# for the same frames: vehicle BEV AP 0.57 against 0.48 after 3,000 frames), rotation
-# augmentation of +-0.2 rad instead of +-pi/4 (the streets are axis-aligned; learning every
-# heading does not fit in the budget), EMA 0.99 (0.999 averages over most of a short run).
+# Tuned for the budget (docs/results.md): batch 1 (twice the updates of batch 2 for the
+# same frames), rotation augmentation of +-0.2 rad instead of +-pi/4 (the streets are
+# axis-aligned; learning every heading does not fit in the budget), EMA 0.99 (0.999 averages
+# over most of a short run), the axis_sincos heading (vehicle BEV AP 0.535 against 0.477 for
+# sincos and 0.163 for the paper's direct form after 3,000 steps; tools/compare_headings.py).
+# train.max_minutes fits the 4,000-step schedule into 13 minutes on a slower machine.
 model:
   classes:
     - {name: vehicle, center_z: 0.75}
@@ -20,7 +22,7 @@ model:
   pointwise_channels: 32
   fusion_channels: 32
   backbone: {layers: [2, 3, 3], channels: [32, 32, 64], upsample_channels: [32, 32, 32]}
-  head: {width: 32, layers: 2}
+  head: {width: 32, layers: 2, heading: axis_sincos}
 data:
   synthetic: {val_frames: 100}
   augment: {rotation_max: 0.2}
