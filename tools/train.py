@@ -293,7 +293,8 @@ def main(argv=None) -> int:
                     model.train()
                 if tc.max_minutes is not None and step - first_step == tc.calibration_steps // 5:
                     pace_start = (time.monotonic(), step)  # the pace leaves out the first steps (workers starting)
-                if tc.max_minutes is not None and step - first_step >= tc.calibration_steps and (step - first_step) % refit_every == 0:
+                since = step - first_step
+                if tc.max_minutes is not None and (since == tc.calibration_steps or (since > tc.calibration_steps and since % refit_every == 0)):
                     # Fit the schedule into the time budget, from the average pace so far: shorten it
                     # when the configured steps would not fit, lengthen it back when the pace recovers.
                     now = time.monotonic()
