@@ -386,6 +386,10 @@ class HeadConfig:
     # and the release) or the highest return over the output cell less half the prior's
     # height ("points_top"); see pillar_od.task.box_coder.
     z_reference: Literal["prior", "points_top"] = "prior"
+    # Whether the head sees the LiDAR's height map (highest and lowest return per output
+    # cell and over the roof's and the ground's neighbourhoods) beside the backbone's
+    # features; see pillar_od.task.pillar.height_features.
+    height_features: bool = False
 
     def validate(self):
         # The registries live with the task code; imported here, once the config is loaded.
@@ -396,6 +400,8 @@ class HeadConfig:
         _one_of("heading", self.heading, HEADING_CODERS)
         if self.width < 1 or self.layers < 0:
             raise ValueError(f"width must be positive and layers non-negative, got {self.width}, {self.layers}")
+        if self.height_features and self.type != "pillar":
+            raise ValueError(f"height_features is implemented for the pillar head only, not {self.type!r}")
         if self.z_reference != "prior" and self.type != "pillar":
             raise ValueError(
                 f"z_reference={self.z_reference!r} is implemented for the pillar head only, not {self.type!r}"

@@ -66,15 +66,75 @@ class PillarOutput:
     z_top: torch.Tensor | None = None  # [B, H * W] highest return over each cell, -inf for none
 
 
-def highest_returns(points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid) -> torch.Tensor:
-    """``[B, H * W]`` float32 the highest z (metres) of the points over each cell of ``grid``
-    (x along columns, y along rows), -inf where a cell has none."""
+def _cell_extreme(
+    points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid, reduce: str
+) -> torch.Tensor:
+    """``[B, H * W]`` float32 the largest (``reduce="amax"``) or smallest (``"amin"``) z
+    (metres) of the points over each cell of ``grid``; -inf / +inf where a cell has none."""
     h, w = grid.shape
     cell, inside = _cell_of(points[:, :2].float(), grid)
     flat = point_batch[inside] * (h * w) + cell[inside]
-    top = points.new_full((batch_size * h * w,), -math.inf, dtype=torch.float32)
-    top.scatter_reduce_(0, flat, points[inside, 2].float(), reduce="amax", include_self=True)
-    return top.view(batch_size, h * w)
+    empty = -math.inf if reduce == "amax" else math.inf
+    out = points.new_full((batch_size * h * w,), empty, dtype=torch.float32)
+    out.scatter_reduce_(0, flat, points[inside, 2].float(), reduce=reduce, include_self=True)
+    return out.view(batch_size, h * w)
+
+
+def highest_returns(points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid) -> torch.Tensor:
+    """``[B, H * W]`` float32 the highest z (metres) of the points over each cell of ``grid``
+    (x along columns, y along rows), -inf where a cell has none."""
+    return _cell_extreme(points, point_batch, batch_size, grid, "amax")
+
+
+def _window_cells(metres: float, grid: Grid) -> int:
+    """The odd number of cells closest to ``metres`` along the grid's coarser axis (>= 1)."""
+    cells = max(1, round(metres / max(grid.cell)))
+    return cells if cells % 2 else cells + 1
+
+
+def _window_max(values: torch.Tensor, window: int) -> torch.Tensor:
+    """``[B, H, W]`` the maximum over a ``window`` x ``window`` neighbourhood (same size)."""
+    if window == 1:
+        return values
+    return nn.functional.max_pool2d(values[:, None], window, stride=1, padding=window // 2)[:, 0]
+
+
+# The height map's neighbourhoods (metres): the roof of a car is the highest return within
+# about half its length of any cell on it (hood and boot cells are lower); the local ground
+# is the lowest return within a car's length, where the road around it shows.
+ROOF_WINDOW_M = 3.0
+GROUND_WINDOW_M = 6.0
+HEIGHT_FEATURES = 6
+
+
+def height_features(points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid) -> torch.Tensor:
+    """``[B, 6, H, W]`` float32 the LiDAR's height map on the output ``grid``, handed to the
+    head beside the backbone's features (``HeadConfig.height_features``): per cell whether it
+    has returns (1/0), its highest and lowest return, the highest return within
+    :data:`ROOF_WINDOW_M` and the lowest within :data:`GROUND_WINDOW_M`, and whether that
+    neighbourhood has returns (heights in metres, vehicle frame; 0 where there are none).
+
+    The backbone's features carry absolute height poorly (a linear probe of the CPU model's
+    backbone output explains 9% of the variance of the box centre's z; docs/results.md),
+    while the roof and the road around a car fix its z and height to a few centimetres.
+    """
+    h, w = grid.shape
+    top = _cell_extreme(points, point_batch, batch_size, grid, "amax").view(batch_size, h, w)
+    low = _cell_extreme(points, point_batch, batch_size, grid, "amin").view(batch_size, h, w)
+    occupied = torch.isfinite(top)
+    roof = _window_max(top, _window_cells(ROOF_WINDOW_M, grid))
+    ground = -_window_max(-low, _window_cells(GROUND_WINDOW_M, grid))
+    near = torch.isfinite(ground)
+    zero = torch.zeros_like(top)
+    maps = [
+        occupied.float(),
+        torch.where(occupied, top, zero),
+        torch.where(occupied, low, zero),
+        torch.where(torch.isfinite(roof), roof, zero),
+        torch.where(near, ground, zero),
+        near.float(),
+    ]
+    return torch.stack(maps, dim=1)
 
 
 class ConvBranch(nn.Sequential):
@@ -107,6 +167,8 @@ class PillarHead(nn.Module):
         super().__init__()
         head = model.head
         self.z_from_points = head.z_reference == "points_top"
+        self.height_features = head.height_features
+        in_channels += HEIGHT_FEATURES if head.height_features else 0
         self.cls = ConvBranch(in_channels, head.width, head.layers, len(model.classes))
         self.reg = ConvBranch(in_channels, head.width, head.layers, box_coder(model).channels)
         init_prediction_layers(self.cls.output, self.reg.output)
@@ -115,6 +177,9 @@ class PillarHead(nn.Module):
         z_top = None
         if self.z_from_points:
             z_top = highest_returns(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid)
+        if self.height_features:
+            heights = height_features(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid)
+            features = torch.cat([features, heights.to(features.dtype)], dim=1)
         return PillarOutput(self.cls(features), self.reg(features), inputs.grid, z_top)
 
 

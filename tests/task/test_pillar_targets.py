@@ -180,6 +180,43 @@ def test_highest_returns_per_cell_and_frame():
     assert torch.isinf(top).sum() == 2 * 64 - 2  # the point off the grid is nowhere
 
 
+def test_height_features_hold_each_cells_extremes_and_the_neighbourhoods():
+    from pillar_od.task.pillar import HEIGHT_FEATURES, height_features
+
+    # A "roof" at 1.8 m in cell (4, 4), a hood at 1.0 m beside it in (4, 5), road at -0.2 m
+    # two cells away in (4, 6); frame 1 has one point off the grid only.
+    points = torch.tensor([[0.5, 0.5, 1.8], [0.5, 0.5, 1.2], [1.5, 0.5, 1.0], [2.5, 0.5, -0.2], [9.0, 0.0, 5.0]])
+    maps = height_features(points, torch.tensor([0, 0, 0, 0, 1]), 2, GRID)
+    assert maps.shape == (2, HEIGHT_FEATURES, 8, 8)
+    occupied, top, low, roof, ground, near = maps[0]
+    assert occupied.sum() == 3 and occupied[4, 4] == 1 and occupied[0, 0] == 0
+    assert top[4, 4] == pytest.approx(1.8) and low[4, 4] == pytest.approx(1.2)
+    assert top[0, 0] == 0 and low[0, 0] == 0  # empty cells read 0, flagged by ``occupied``
+    # The roof window (3 m: 3 cells) lifts the hood cell to the roof; not the road cell.
+    assert roof[4, 5] == pytest.approx(1.8) and roof[4, 6] == pytest.approx(1.0)
+    # The ground window (6 m: 7 cells) reaches the road from the roof cell.
+    assert ground[4, 4] == pytest.approx(-0.2) and near[4, 4] == 1
+    assert near[0, 7] == 0 and ground[0, 7] == 0  # nothing within 3 cells of the corner
+    assert (maps[1] == 0).all()  # the point off the grid is nowhere
+
+
+def test_the_height_features_widen_the_head_input():
+    from pillar_od.config import load_config
+    from pillar_od.task.base import HeadInputs
+    from pillar_od.task.pillar import HEIGHT_FEATURES, PillarHead
+
+    config = load_config("synthetic_tiny", ["model.head.height_features=true"]).model
+    head = PillarHead(config, 16)
+    assert head.cls[0][0].in_channels == 16 + HEIGHT_FEATURES
+    out = head(
+        torch.randn(1, 16, 8, 8),
+        HeadInputs(GRID, torch.tensor([[0.5, 0.5, 1.0]]), torch.zeros(1, dtype=torch.int64), 1),
+    )
+    assert out.cls_logits.shape == (1, 1, 8, 8) and torch.isfinite(out.box_regression).all()
+    with pytest.raises(ValueError, match="height_features is implemented for the pillar head only"):
+        load_config(None, ["model.head.type=anchor", "model.head.height_features=true"])
+
+
 def test_code_weights_must_match_the_regression_width():
     from pillar_od.config import load_config
     from pillar_od.task import build_task
