@@ -390,6 +390,9 @@ class HeadConfig:
     # cell and over the roof's and the ground's neighbourhoods) beside the backbone's
     # features; see pillar_od.task.pillar.height_features.
     height_features: bool = False
+    # Whether the head also predicts the 3D IoU of each cell's box with its object and ranks
+    # the boxes by class probability and predicted IoU together (decode.iou_score_weight).
+    iou_score: bool = False
 
     def validate(self):
         # The registries live with the task code; imported here, once the config is loaded.
@@ -400,6 +403,8 @@ class HeadConfig:
         _one_of("heading", self.heading, HEADING_CODERS)
         if self.width < 1 or self.layers < 0:
             raise ValueError(f"width must be positive and layers non-negative, got {self.width}, {self.layers}")
+        if self.iou_score and self.type != "pillar":
+            raise ValueError(f"iou_score is implemented for the pillar head only, not {self.type!r}")
         if self.height_features and self.type != "pillar":
             raise ValueError(f"height_features is implemented for the pillar head only, not {self.type!r}")
         if self.z_reference != "prior" and self.type != "pillar":
@@ -517,11 +522,13 @@ class LossConfig:
     # Per regressed value weights of the SmoothL1 term (dx, dy, dz, dl, dw, dh, then the
     # heading form's values); empty: all 1.
     code_weights: tuple[float, ...] = ()
+    # Weight of the IoU branch's cross-entropy (model.head.iou_score).
+    iou_weight: float = 1.0
 
     def validate(self):
         if not 0.0 <= self.focal_alpha <= 1.0:
             raise ValueError(f"focal_alpha must lie in [0, 1], got {self.focal_alpha}")
-        for name in ("focal_gamma", "cls_weight", "reg_weight"):
+        for name in ("focal_gamma", "cls_weight", "reg_weight", "iou_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         _positive("smooth_l1_sigma", self.smooth_l1_sigma)
@@ -537,8 +544,17 @@ class DecodeConfig:
     pre_nms_top_k: int = 4096
     max_boxes: int = 200
     nms_iou_type: Literal["3d", "bev"] = "3d"
+    # When set, each kept box becomes the score-weighted mean of the candidates within this
+    # BEV IoU of it (weighted box fusion; pillar_od.task.decode.fuse_boxes); None: plain NMS.
+    box_fusion_iou: float | None = None
+    # With model.head.iou_score: a box's score is p_class^(1 - w) * p_iou^w.
+    iou_score_weight: float = 0.5
 
     def validate(self):
+        if not 0.0 <= self.iou_score_weight <= 1.0:
+            raise ValueError(f"iou_score_weight must lie in [0, 1], got {self.iou_score_weight}")
+        if self.box_fusion_iou is not None and not 0.0 < self.box_fusion_iou <= 1.0:
+            raise ValueError(f"box_fusion_iou must lie in (0, 1] or be null, got {self.box_fusion_iou}")
         if not 0.0 <= self.score_threshold < 1.0:
             raise ValueError(f"score_threshold must lie in [0, 1), got {self.score_threshold}")
         if self.pre_nms_top_k < 1 or self.max_boxes < 1:

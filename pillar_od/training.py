@@ -368,7 +368,8 @@ class RunLog:
         if not (step % self.cfg.train.log_every == 0 or step == state.total_steps):
             self.progress.update(1)
             return
-        values = all_reduce_mean(torch.stack([loss.total.detach(), loss.cls, loss.reg]).float()).tolist()
+        terms = [loss.total.detach(), loss.cls, loss.reg] + ([] if loss.iou is None else [loss.iou])
+        values = all_reduce_mean(torch.stack(terms).float()).tolist()
         assert self.window_start is not None, "RunLog.start() comes before step()"
         record = {
             "step": step,
@@ -376,6 +377,7 @@ class RunLog:
             "loss": values[0],
             "cls": values[1],
             "reg": values[2],
+            **({"iou": values[3]} if loss.iou is not None else {}),
             "positives": loss.num_positives,
             "lr": state.optimizer.param_groups[0]["lr"],
             "grad_norm": float(grad_norm),

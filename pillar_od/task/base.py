@@ -70,13 +70,15 @@ class Targets:
 
 @dataclass
 class LossTerms:
-    """``total = cls_weight * cls + reg_weight * reg`` (scalar tensors; ``cls``/``reg``
-    detached for logging) and the number of positives in this process's batch."""
+    """``total = cls_weight * cls + reg_weight * reg`` (+ ``iou_weight * iou`` for a head
+    with an IoU branch; scalar tensors, the terms detached for logging) and the number of
+    positives in this process's batch."""
 
     total: torch.Tensor
     cls: torch.Tensor
     reg: torch.Tensor
     num_positives: int
+    iou: torch.Tensor | None = None
 
 
 class ClassTable:

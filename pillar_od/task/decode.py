@@ -5,10 +5,16 @@ Per frame: of the (candidate, class) scores, the ``pre_nms_top_k`` (4,096) best 
 ``score_threshold``; their boxes decoded by the head's :class:`~pillar_od.task.box_coder.BoxCoder`;
 greedy rotated NMS per class with that class's IoU threshold (paper: 3D IoU 0.7 vehicle,
 0.2 pedestrian); the ``max_boxes`` (200) best kept.
+
+With ``decode.box_fusion_iou`` set, each kept box is then replaced by the score-weighted
+mean of the candidates that overlap it (:func:`fuse_boxes`): every cell inside an object
+predicts it, the best-scoring cell is often not the best-placed one, and the mean of the
+cluster is placed better than any one member (docs/results.md).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 import torch
@@ -16,6 +22,7 @@ import torch
 import pillar_ext
 
 from ..config import ClassConfig, DecodeConfig
+from ..geometry import wrap_angle
 
 
 @dataclass
@@ -80,6 +87,8 @@ def nms_per_class(
             ``classes``.
     """
     kept = []
+    if config.box_fusion_iou is not None:
+        boxes = boxes.clone()  # fused boxes are written over the kept ones
     for i, c in enumerate(classes):
         mine = torch.nonzero(class_index == i).squeeze(1)
         if mine.numel() == 0:
@@ -88,6 +97,8 @@ def nms_per_class(
         order = pillar_ext.nms_rotated(
             boxes[mine], scores[mine], c.nms_iou, iou_type=config.nms_iou_type, max_output=config.max_boxes
         )
+        if config.box_fusion_iou is not None:
+            boxes[mine[order]] = fuse_boxes(boxes[mine], scores[mine], order, config.box_fusion_iou)
         kept.append(mine[order])
     if not kept:
         return Detections.empty(scores.device)
@@ -97,3 +108,41 @@ def nms_per_class(
     chosen = chosen[: config.max_boxes]
     type_ids = torch.tensor([c.type_id for c in classes], device=scores.device)
     return Detections(boxes=boxes[chosen], scores=scores[chosen], labels=type_ids[class_index[chosen]])
+
+
+def fuse_boxes(
+    candidates: torch.Tensor, scores: torch.Tensor, kept: torch.Tensor, iou_threshold: float
+) -> torch.Tensor:
+    """Weighted box fusion of one class's NMS output.
+
+    Each candidate joins the best-scoring kept box whose BEV IoU with it is at least
+    ``iou_threshold`` (a kept box always joins itself); a kept box becomes the mean of its
+    members weighted by their scores: centre and size averaged, the heading averaged as
+    offsets from the kept box's own heading modulo pi (members pointing the other way count
+    with their axis, so the kept box's direction stays).
+
+    Args:
+        candidates: ``[T, 7]`` boxes; ``scores [T]`` in [0, 1].
+        kept: ``[K]`` int64 indices into ``candidates`` of the boxes NMS kept, best first.
+
+    Returns:
+        ``[K, 7]`` the fused boxes, in the order of ``kept``.
+    """
+    k = kept.numel()
+    anchor = candidates[kept]
+    if k == 0:
+        return anchor
+    close = pillar_ext.box_iou_bev(anchor, candidates) >= iou_threshold  # [K, T]
+    owner = close.to(torch.uint8).argmax(dim=0)  # the first (best) kept box overlapping each
+    owner[kept] = torch.arange(k, device=kept.device)
+    member = close.any(dim=0)
+    member[kept] = True
+    owner, weight, boxes = owner[member], scores[member].float(), candidates[member].float()
+    total = torch.zeros(k, device=boxes.device).index_add_(0, owner, weight)
+    mean = torch.zeros(k, 6, device=boxes.device).index_add_(0, owner, weight[:, None] * boxes[:, :6])
+    offset = wrap_angle(boxes[:, 6] - anchor[owner, 6].float())
+    offset = torch.where(offset.abs() > math.pi / 2, offset - torch.sign(offset) * math.pi, offset)
+    turn = torch.zeros(k, device=boxes.device).index_add_(0, owner, weight * offset)
+    total = total.clamp_min(torch.finfo(torch.float32).tiny)
+    heading = wrap_angle(anchor[:, 6].float() + turn / total)
+    return torch.cat([mean / total[:, None], heading[:, None]], dim=1).to(candidates.dtype)

@@ -27,7 +27,7 @@ the cell centres, NMS per class (:mod:`pillar_od.task.decode`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -41,6 +41,7 @@ from ..model.layers import conv_bn_relu
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder
 from .decode import Detections, nms_per_class, top_candidates
+from .losses import positive_normaliser
 
 if TYPE_CHECKING:  # pillar_od.model imports the task package
     from ..model.views import Grid
@@ -64,6 +65,7 @@ class PillarOutput:
     box_regression: torch.Tensor
     grid: Grid
     z_top: torch.Tensor | None = None  # [B, H * W] highest return over each cell, -inf for none
+    iou_logits: torch.Tensor | None = None  # [B, 1, H, W] predicted 3D IoU of each cell's box (logit)
 
 
 def _cell_extreme(
@@ -169,8 +171,11 @@ class PillarHead(nn.Module):
         self.z_from_points = head.z_reference == "points_top"
         self.height_features = head.height_features
         in_channels += HEIGHT_FEATURES if head.height_features else 0
+        self.box_channels = box_coder(model).channels
+        self.iou_score = head.iou_score
         self.cls = ConvBranch(in_channels, head.width, head.layers, len(model.classes))
-        self.reg = ConvBranch(in_channels, head.width, head.layers, box_coder(model).channels)
+        # The IoU prediction, when on, is one more output of the regression branch.
+        self.reg = ConvBranch(in_channels, head.width, head.layers, self.box_channels + int(head.iou_score))
         init_prediction_layers(self.cls.output, self.reg.output)
 
     def forward(self, features: torch.Tensor, inputs: HeadInputs) -> PillarOutput:
@@ -180,7 +185,9 @@ class PillarHead(nn.Module):
         if self.height_features:
             heights = height_features(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid)
             features = torch.cat([features, heights.to(features.dtype)], dim=1)
-        return PillarOutput(self.cls(features), self.reg(features), inputs.grid, z_top)
+        reg = self.reg(features)
+        iou = reg[:, self.box_channels :] if self.iou_score else None
+        return PillarOutput(self.cls(features), reg[:, : self.box_channels], inputs.grid, z_top, iou)
 
 
 @dataclass
@@ -305,7 +312,30 @@ class PillarTask(DetectionTask):
         reg_map = output.box_regression.float().permute(0, 2, 3, 1)
         prediction = reg_map.reshape(-1, reg_map.shape[-1])[targets.positive_index]
         cls_weight = targets.cls_weight[..., None]
-        return self.detection_loss(logits, cls_weight, prediction, targets)
+        terms = self.detection_loss(logits, cls_weight, prediction, targets)
+        if output.iou_logits is not None:
+            terms = self.add_iou_loss(terms, output, prediction, targets)
+        return terms
+
+    def add_iou_loss(
+        self, terms: LossTerms, output: PillarOutput, prediction: torch.Tensor, targets: CellTargets
+    ) -> LossTerms:
+        """``terms`` with the IoU branch's loss added to the total: at each positive cell,
+        the binary cross-entropy of the predicted IoU against the 3D IoU of the cell's
+        decoded box (no gradient through the box) with its ground truth, divided by the
+        positive normaliser and weighted by ``loss.iou_weight``."""
+        hw = output.grid.shape[0] * output.grid.shape[1]
+        index = targets.positive_index
+        centers = output.grid.cell_centers(device=prediction.device)[index % hw]
+        z_top = None if output.z_top is None else output.z_top.reshape(-1)[index]
+        with torch.no_grad():
+            boxes = self.coder.decode(prediction.detach(), centers, targets.positive_class, z_top)
+            quality = pillar_ext.box_iou_3d(boxes, targets.boxes, aligned=True).clamp(0.0, 1.0)
+        logit = output.iou_logits.float().permute(0, 2, 3, 1).reshape(-1)[index]
+        bce = nn.functional.binary_cross_entropy_with_logits(logit, quality, reduction="sum")
+        iou = bce / positive_normaliser(targets.num_positives, logit.device)
+        total = terms.total + self.config.loss.iou_weight * iou
+        return replace(terms, total=total, iou=iou.detach())
 
     def predict(self, output: PillarOutput) -> list[Detections]:
         centers = output.grid.cell_centers(device=output.cls_logits.device)
@@ -315,6 +345,7 @@ class PillarTask(DetectionTask):
                 output.box_regression[b],
                 centers,
                 None if output.z_top is None else output.z_top[b],
+                None if output.iou_logits is None else output.iou_logits[b],
             )
             for b in range(output.cls_logits.shape[0])
         ]
@@ -325,12 +356,19 @@ class PillarTask(DetectionTask):
         box_regression: torch.Tensor,
         centers: torch.Tensor,
         z_top: torch.Tensor | None = None,
+        iou_logits: torch.Tensor | None = None,
     ) -> Detections:
         """Detections of one frame from ``cls_logits [K, H, W]``, ``box_regression [R, H, W]``,
-        the output cell ``centers [H * W, 2]`` (metres) and, for a points z reference, the
-        cells' highest returns ``z_top [H * W]``."""
+        the output cell ``centers [H * W, 2]`` (metres), for a points z reference the cells'
+        highest returns ``z_top [H * W]``, and with the IoU branch its ``iou_logits [1, H,
+        W]``: then a cell's score is ``p_class^(1 - a) * p_iou^a`` with ``a =
+        decode.iou_score_weight`` (the IoU-rectified score of CIA-SSD and AFDetV2)."""
         k = cls_logits.shape[0]
-        scores = torch.sigmoid(cls_logits.float()).permute(1, 2, 0).reshape(-1)  # index = cell * K + class
+        probabilities = torch.sigmoid(cls_logits.float())
+        if iou_logits is not None:
+            a = self.config.decode.iou_score_weight
+            probabilities = probabilities ** (1.0 - a) * torch.sigmoid(iou_logits.float()) ** a
+        scores = probabilities.permute(1, 2, 0).reshape(-1)  # index = cell * K + class
         values, cell, class_index = top_candidates(scores, k, self.config.decode)
         reg = box_regression.float().permute(1, 2, 0).reshape(-1, box_regression.shape[0])[cell]
         boxes = self.coder.decode(reg, centers[cell], class_index, None if z_top is None else z_top[cell])

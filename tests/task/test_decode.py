@@ -79,3 +79,37 @@ def test_threshold_top_k_and_box_limit():
 def test_nothing_above_the_threshold_gives_no_boxes():
     (result,) = decode_output(maps_with({}, {}))
     assert len(result) == 0 and result.boxes.shape == (0, 7)
+
+
+def test_box_fusion_averages_each_cluster_by_score():
+    from pillar_od.task.decode import fuse_boxes
+
+    car = [5.0, 5.0, 0.8, 4.5, 2.0, 1.6, 0.3]
+    behind = [5.4, 5.0, 1.0, 4.9, 2.0, 1.8, 0.3 - math.pi + 0.1]  # the same car, pointing back
+    far = [20.0, 5.0, 0.8, 4.0, 1.8, 1.5, 0.0]
+    near_far = [20.5, 5.0, 0.8, 4.0, 1.8, 1.5, 0.0]
+    candidates = torch.tensor([car, behind, far, near_far])
+    scores = torch.tensor([0.9, 0.3, 0.8, 0.2])
+    fused = fuse_boxes(candidates, scores, torch.tensor([0, 2]), 0.5)
+    expected_x = (0.9 * 5.0 + 0.3 * 5.4) / 1.2
+    assert fused[0, 0].item() == pytest.approx(expected_x)
+    assert fused[0, 5].item() == pytest.approx((0.9 * 1.6 + 0.3 * 1.8) / 1.2)
+    # The backwards member counts with its axis (offset +0.1), the direction stays the car's.
+    assert fused[0, 6].item() == pytest.approx(0.3 + 0.3 * 0.1 / 1.2)
+    assert fused[1, 0].item() == pytest.approx((0.8 * 20.0 + 0.2 * 20.5) / 1.0)
+    # A kept box never joins another cluster, even where it overlaps an earlier kept box.
+    both_kept = fuse_boxes(candidates[:2], scores[:2], torch.tensor([0, 1]), 0.3)
+    torch.testing.assert_close(both_kept, candidates[:2])
+
+
+def test_box_fusion_in_decoding_moves_the_kept_box_only_when_enabled():
+    car = [5.0, 5.0, 0.8, 4.5, 2.0, 1.6, 0.3]
+    car_shifted = [5.2, 5.0, 0.8, 4.5, 2.0, 1.6, 0.3]
+    maps = maps_with({(0, 5, 5): car, (0, 5, 4): car_shifted}, {(0, 5, 5): 0.9, (0, 5, 4): 0.6})
+    (plain,) = decode_output(maps)
+    (fused,) = decode_output(maps, replace(DEFAULT_DECODE, box_fusion_iou=0.5))
+    assert len(plain) == len(fused) == 1 and fused.scores.tolist() == plain.scores.tolist()
+    assert plain.boxes[0, 0].item() == pytest.approx(5.0, abs=1e-4)
+    assert fused.boxes[0, 0].item() == pytest.approx((0.9 * 5.0 + 0.6 * 5.2) / 1.5, abs=1e-4)
+    with pytest.raises(ValueError, match="box_fusion_iou must lie in"):
+        load_config(None, ["decode.box_fusion_iou=0"])
