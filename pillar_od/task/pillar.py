@@ -314,16 +314,17 @@ class PillarTask(DetectionTask):
         cls_weight = targets.cls_weight[..., None]
         terms = self.detection_loss(logits, cls_weight, prediction, targets)
         if output.iou_logits is not None:
-            terms = self.add_iou_loss(terms, output, prediction, targets)
+            iou = self.iou_loss(output.iou_logits, output, prediction, targets)
+            terms = replace(terms, total=terms.total + self.config.loss.iou_weight * iou, iou=iou.detach())
         return terms
 
-    def add_iou_loss(
-        self, terms: LossTerms, output: PillarOutput, prediction: torch.Tensor, targets: CellTargets
-    ) -> LossTerms:
-        """``terms`` with the IoU branch's loss added to the total: at each positive cell,
-        the binary cross-entropy of the predicted IoU against the 3D IoU of the cell's
-        decoded box (no gradient through the box) with its ground truth, divided by the
-        positive normaliser and weighted by ``loss.iou_weight``."""
+    def iou_loss(
+        self, iou_logits: torch.Tensor, output: PillarOutput, prediction: torch.Tensor, targets: CellTargets
+    ) -> torch.Tensor:
+        """The IoU branch's loss (added to the total times ``loss.iou_weight``): at each
+        positive cell, the binary cross-entropy of the predicted IoU (``iou_logits [B, 1, H,
+        W]``) against the 3D IoU of the cell's decoded box (no gradient through the box) with
+        its ground truth, divided by the positive normaliser."""
         hw = output.grid.shape[0] * output.grid.shape[1]
         index = targets.positive_index
         centers = output.grid.cell_centers(device=prediction.device)[index % hw]
@@ -331,11 +332,9 @@ class PillarTask(DetectionTask):
         with torch.no_grad():
             boxes = self.coder.decode(prediction.detach(), centers, targets.positive_class, z_top)
             quality = pillar_ext.box_iou_3d(boxes, targets.boxes, aligned=True).clamp(0.0, 1.0)
-        logit = output.iou_logits.float().permute(0, 2, 3, 1).reshape(-1)[index]
+        logit = iou_logits.float().permute(0, 2, 3, 1).reshape(-1)[index]
         bce = nn.functional.binary_cross_entropy_with_logits(logit, quality, reduction="sum")
-        iou = bce / positive_normaliser(targets.num_positives, logit.device)
-        total = terms.total + self.config.loss.iou_weight * iou
-        return replace(terms, total=total, iou=iou.detach())
+        return bce / positive_normaliser(targets.num_positives, logit.device)
 
     def predict(self, output: PillarOutput) -> list[Detections]:
         centers = output.grid.cell_centers(device=output.cls_logits.device)
