@@ -21,7 +21,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
+from typing import Any
 
 from torch.utils.data import Dataset
 
@@ -57,6 +60,66 @@ def _check_interval(name: str, value, low: float, high: float, *, integer: bool 
     _check(ok, name, f"a (min, max) tuple with {low} <= min <= max <= {high}", value)
 
 
+def _check_name(name: str, value) -> None:
+    _check(isinstance(value, str) and bool(value), name, "a non-empty string", value)
+
+
+def _check_weights(name: str, value) -> None:
+    ok = (
+        isinstance(value, tuple)
+        and len(value) == 4
+        and all(isinstance(v, (int, float)) and v >= 0 for v in value)
+        and sum(value) > 0
+    )
+    _check(ok, name, "4 non-negative weights (car, van, truck, bus), not all 0", value)
+
+
+# Fields that state their own check (in the field's metadata, run by _check_fields), so that a
+# field's bounds stand next to its default.
+
+
+def _checked(default, check: Callable[[str, Any], None]) -> Any:
+    return field(default=default, metadata={"check": check})
+
+
+def _name(default: str) -> str:
+    """A non-empty string."""
+    return _checked(default, _check_name)
+
+
+def _number(default: float, low: float, high: float) -> float:
+    """A finite number in [low, high]."""
+    return _checked(default, partial(_check_range, low=low, high=high))
+
+
+def _integer(default: int, low: int, high: int) -> int:
+    """An integer in [low, high]."""
+    return _checked(default, partial(_check_range, low=low, high=high, integer=True))
+
+
+def _interval(default: tuple, low: float, high: float, *, integer: bool = False) -> Any:
+    """A ``(min, max)`` tuple with low <= min <= max <= high."""
+    return _checked(default, partial(_check_interval, low=low, high=high, integer=integer))
+
+
+def _per_100m(default: float) -> float:
+    """A density per 100 m (of lane, kerb or pavement): a number in [0, 50]."""
+    return _number(default, 0.0, 50.0)
+
+
+def _probability(default: float) -> float:
+    """A number in [0, 1]."""
+    return _number(default, 0.0, 1.0)
+
+
+def _check_fields(config) -> None:
+    """Runs the check that each field of the dataclass ``config`` states, in field order."""
+    for f in fields(config):
+        check = f.metadata.get("check")
+        if check is not None:
+            check(f.name, getattr(config, f.name))
+
+
 @dataclass(frozen=True)
 class SensorConfig:
     """A spinning LiDAR at ``(0, 0, mount_height)`` in the vehicle frame (ground below it at z = 0).
@@ -72,40 +135,29 @@ class SensorConfig:
     far surfaces return fewer points, as on a real sensor.
     """
 
-    name: str = "waymo"
-    num_beams: int = 64
-    elevation_max_deg: float = 2.4
-    elevation_min_deg: float = -17.6
-    azimuth_steps: int = 2650
-    max_range: float = 75.0
-    min_range: float = 1.0
-    mount_height: float = 2.0
-    range_noise_std: float = 0.02
-    range_noise_clip: float = 3.0
-    dropout: float = 0.02
-    detection_threshold: float = 0.004
-    reference_range: float = 50.0
+    name: str = _name("waymo")
+    num_beams: int = _integer(64, 1, 512)
+    elevation_max_deg: float = _number(2.4, -89.0, 89.0)
+    elevation_min_deg: float = _number(-17.6, -89.0, 89.0)
+    azimuth_steps: int = _integer(2650, 8, 20000)
+    max_range: float = _number(75.0, 1.0, 500.0)
+    min_range: float = 1.0  # in [0, max_range]: checked by validate()
+    mount_height: float = _number(2.0, 0.3, 10.0)
+    range_noise_std: float = _number(0.02, 0.0, 1.0)
+    range_noise_clip: float = _number(3.0, 0.0, 10.0)
+    dropout: float = _number(0.02, 0.0, 0.99)
+    detection_threshold: float = _number(0.004, 0.0, 1.0)
+    reference_range: float = _number(50.0, 1.0, 1000.0)
 
     def validate(self):
-        _check(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
-        _check_range("num_beams", self.num_beams, 1, 512, integer=True)
-        _check_range("azimuth_steps", self.azimuth_steps, 8, 20000, integer=True)
-        _check_range("elevation_max_deg", self.elevation_max_deg, -89.0, 89.0)
-        _check_range("elevation_min_deg", self.elevation_min_deg, -89.0, 89.0)
+        _check_fields(self)
         _check(
             self.elevation_min_deg < self.elevation_max_deg,
             "elevation_min_deg",
             f"below elevation_max_deg ({self.elevation_max_deg})",
             self.elevation_min_deg,
         )
-        _check_range("max_range", self.max_range, 1.0, 500.0)
         _check_range("min_range", self.min_range, 0.0, self.max_range)
-        _check_range("mount_height", self.mount_height, 0.3, 10.0)
-        _check_range("range_noise_std", self.range_noise_std, 0.0, 1.0)
-        _check_range("range_noise_clip", self.range_noise_clip, 0.0, 10.0)
-        _check_range("dropout", self.dropout, 0.0, 0.99)
-        _check_range("detection_threshold", self.detection_threshold, 0.0, 1.0)
-        _check_range("reference_range", self.reference_range, 1.0, 1000.0)
 
     @property
     def num_rays(self) -> int:
@@ -165,56 +217,28 @@ class SceneConfig:
     multiplies them all, so object counts vary from quiet to crowded streets.
     """
 
-    name: str = "urban"
-    half_extent: float = 80.0
-    busyness: tuple[float, float] = (0.3, 1.4)
-    lanes_per_direction: tuple[int, int] = (1, 3)
-    lane_width: tuple[float, float] = (3.1, 3.7)
-    max_cross_roads: int = 2
-    traffic_per_100m: float = 2.6
-    parked_per_100m: float = 6.0
-    parking_lot_probability: float = 0.25
-    pedestrians_per_100m: float = 3.0
-    cyclists_per_100m: float = 0.3
-    vehicle_mix: tuple[float, float, float, float] = (0.72, 0.14, 0.08, 0.06)
-    building_probability: float = 0.7
-    trees_per_100m: float = 5.0
-    poles_per_100m: float = 3.0
-    clutter_per_100m: float = 3.0
-    ground_slope_max: float = 0.03
-    ground_bumps: int = 4
-    ground_bump_height: float = 0.8
+    name: str = _name("urban")
+    half_extent: float = _number(80.0, 10.0, 300.0)
+    busyness: tuple[float, float] = _interval((0.3, 1.4), 0.0, 10.0)
+    lanes_per_direction: tuple[int, int] = _interval((1, 3), 1, 4, integer=True)
+    lane_width: tuple[float, float] = _interval((3.1, 3.7), 2.8, 4.5)
+    max_cross_roads: int = _integer(2, 0, 3)
+    traffic_per_100m: float = _per_100m(2.6)
+    parked_per_100m: float = _per_100m(6.0)
+    parking_lot_probability: float = _probability(0.25)
+    pedestrians_per_100m: float = _per_100m(3.0)
+    cyclists_per_100m: float = _per_100m(0.3)
+    vehicle_mix: tuple[float, float, float, float] = _checked((0.72, 0.14, 0.08, 0.06), _check_weights)
+    building_probability: float = _probability(0.7)
+    trees_per_100m: float = _per_100m(5.0)
+    poles_per_100m: float = _per_100m(3.0)
+    clutter_per_100m: float = _per_100m(3.0)
+    ground_slope_max: float = _number(0.03, 0.0, 0.08)
+    ground_bumps: int = _integer(4, 0, 8)
+    ground_bump_height: float = _number(0.8, 0.0, 3.0)
 
     def validate(self):
-        _check(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
-        _check_range("half_extent", self.half_extent, 10.0, 300.0)
-        _check_interval("busyness", self.busyness, 0.0, 10.0)
-        _check_interval("lanes_per_direction", self.lanes_per_direction, 1, 4, integer=True)
-        _check_interval("lane_width", self.lane_width, 2.8, 4.5)
-        _check_range("max_cross_roads", self.max_cross_roads, 0, 3, integer=True)
-        for name in (
-            "traffic_per_100m",
-            "parked_per_100m",
-            "pedestrians_per_100m",
-            "cyclists_per_100m",
-            "trees_per_100m",
-            "poles_per_100m",
-            "clutter_per_100m",
-        ):
-            _check_range(name, getattr(self, name), 0.0, 50.0)
-        for name in ("parking_lot_probability", "building_probability"):
-            _check_range(name, getattr(self, name), 0.0, 1.0)
-        mix = self.vehicle_mix
-        ok = (
-            isinstance(mix, tuple)
-            and len(mix) == 4
-            and all(isinstance(v, (int, float)) and v >= 0 for v in mix)
-            and sum(mix) > 0
-        )
-        _check(ok, "vehicle_mix", "4 non-negative weights (car, van, truck, bus), not all 0", mix)
-        _check_range("ground_slope_max", self.ground_slope_max, 0.0, 0.08)
-        _check_range("ground_bumps", self.ground_bumps, 0, 8, integer=True)
-        _check_range("ground_bump_height", self.ground_bump_height, 0.0, 3.0)
+        _check_fields(self)
 
     @classmethod
     def preset(cls, name: str) -> SceneConfig:
@@ -269,9 +293,9 @@ class SyntheticConfig:
 
     sensor: SensorConfig = field(default_factory=SensorConfig.tiny)
     scene: SceneConfig = field(default_factory=SceneConfig.tiny)
-    train_frames: int = 2000
-    val_frames: int = 200
-    seed: int = 0
+    train_frames: int = _integer(2000, 0, 10**9)
+    val_frames: int = _integer(200, 0, 10**9)
+    seed: int = _integer(0, 0, 2**63 - 1)
     cache_dir: str | None = None
 
     def validate(self):
@@ -284,9 +308,7 @@ class SyntheticConfig:
                 getattr(self, name).validate()
             except ValueError as exc:
                 raise ValueError(f"{name}: {exc}") from None
-        _check_range("train_frames", self.train_frames, 0, 10**9, integer=True)
-        _check_range("val_frames", self.val_frames, 0, 10**9, integer=True)
-        _check_range("seed", self.seed, 0, 2**63 - 1, integer=True)
+        _check_fields(self)
         _check(
             self.cache_dir is None or (isinstance(self.cache_dir, str) and bool(self.cache_dir)),
             "cache_dir",
