@@ -236,6 +236,13 @@ def to_dict(config) -> dict:
     return plain(config)
 
 
+def field_values(config, *, exclude: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``{name: value}`` of the dataclass ``config``'s own fields but ``exclude`` (values as
+    they are: not copied or converted, unlike ``dataclasses.asdict``), e.g. to pass a config
+    section on as the keyword arguments of the same names."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name not in exclude}
+
+
 def parse_assignment(text: str) -> dict:
     """``"a.b.c=value"`` -> ``{"a": {"b": {"c": value}}}`` with ``value`` read as YAML
     (so ``[1, 2]``, ``true``, ``null``, ``0.5`` work)."""

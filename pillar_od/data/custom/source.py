@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ...configtools import field_values
 from ..class_map import check_class_map
 from ..conventions import check_convention
 from .dataset import CustomDataset
@@ -42,15 +43,5 @@ class CustomSource:
             )
 
     def build(self, split: str) -> CustomDataset:
-        return CustomDataset(
-            self.root,
-            self.class_map,
-            split=split,
-            point_features=self.point_features,
-            bin_columns=self.bin_columns,
-            intensity_scale=self.intensity_scale,
-            origin_height=self.origin_height,
-            unknown_classes=self.unknown_classes,
-            drop_nan_points=self.drop_nan_points,
-            on_bad_frame=self.on_bad_frame,
-        )
+        """The frames of ``split``: every field is the :class:`CustomDataset` argument of its name."""
+        return CustomDataset(split=split, **field_values(self))

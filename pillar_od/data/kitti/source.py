@@ -7,6 +7,7 @@ from typing import Literal
 
 from torch.utils.data import ConcatDataset, Dataset
 
+from ...configtools import field_values
 from ..class_map import check_class_map
 from ..conventions import check_convention
 from .dataset import DEFAULT_CLASS_MAP, KITTI_ORIGIN_HEIGHT, POINT_COLUMNS, POINT_FEATURES, KittiDataset
@@ -44,19 +45,9 @@ class KittiSource:
         check_convention(self.point_features, self.intensity_scale, self.origin_height)
 
     def build(self, split: str) -> Dataset:
+        """The frames of ``split`` from every root (joined when there are several); the fields
+        besides ``roots`` and ``frames`` are the :class:`KittiDataset` arguments of their names."""
         kitti_split = {"train": "train", "val": "val"}.get(split, split)
-        datasets = [
-            KittiDataset(
-                root,
-                kitti_split,
-                frame_ids=self.frames.get(split),
-                class_map=self.class_map,
-                crop_to_fov=self.crop_to_fov,
-                dontcare_regions=self.dontcare_regions,
-                points_dir=self.points_dir,
-                origin_height=self.origin_height,
-                on_bad_frame=self.on_bad_frame,
-            )
-            for root in self.roots
-        ]
+        options = field_values(self, exclude=("roots", "frames"))
+        datasets = [KittiDataset(root, kitti_split, frame_ids=self.frames.get(split), **options) for root in self.roots]
         return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)

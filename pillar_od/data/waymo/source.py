@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from ...configtools import field_values
 from ..frame import TYPE_NAMES
 from .dataset import POINT_FEATURES, WaymoDataset
 from .range_image import LASER_NAMES
@@ -44,14 +45,8 @@ class WaymoSource:
             raise ValueError(f"frame_stride values must be >= 1, got {self.frame_stride}")
 
     def build(self, split: str) -> WaymoDataset:
+        """The frames of ``split`` (``root/split_folders[split]``, every ``frame_stride[split]``-th);
+        the other fields are the :class:`WaymoDataset` arguments of their names."""
         folder = Path(self.root) / self.split_folders.get(split, split)
-        return WaymoDataset(
-            folder,
-            classes=self.classes,
-            lasers=self.lasers,
-            returns=self.returns,
-            drop_no_label_zone=self.drop_no_label_zone,
-            feature_transform=self.feature_transform,
-            frame_stride=self.frame_stride.get(split, 1),
-            on_bad_frame=self.on_bad_frame,
-        )
+        options = field_values(self, exclude=("root", "split_folders", "frame_stride"))
+        return WaymoDataset(folder, frame_stride=self.frame_stride.get(split, 1), **options)
