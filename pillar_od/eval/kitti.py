@@ -88,6 +88,18 @@ def _check_finite(owner: str, name: str, array: np.ndarray, rows: np.ndarray | N
         raise ValueError(f"{owner}.{name} has a NaN or infinite value in row {row}: {array[row].tolist()}")
 
 
+def _read_fields(record, shapes: Mapping[str, tuple[int, ...]]) -> str:
+    """Converts ``record.names`` to an object array of strings and each field named in
+    ``shapes`` to float64 ``[K, *shape]`` (``_array``), in place, and checks that they all have
+    one row per object; returns the class name that errors are prefixed with."""
+    owner = type(record).__name__
+    record.names = np.asarray([str(n) for n in record.names], dtype=object)
+    for name, shape_tail in shapes.items():
+        setattr(record, name, _array(owner, name, getattr(record, name), shape_tail, np.float64))
+    _check_rows(owner, names=record.names, **{name: getattr(record, name) for name in shapes})
+    return owner
+
+
 @dataclass
 class KittiLabels:
     """One frame's ground truth (every ``label_2`` row, DontCare included).
@@ -108,20 +120,8 @@ class KittiLabels:
     boxes: np.ndarray
 
     def __post_init__(self):
-        owner = "KittiLabels"
-        self.names = np.asarray([str(n) for n in self.names], dtype=object)
-        self.truncation = _array(owner, "truncation", self.truncation, (), np.float64)
-        self.occlusion = _array(owner, "occlusion", self.occlusion, (), np.float64).astype(np.int64)
-        self.bbox = _array(owner, "bbox", self.bbox, (4,), np.float64)
-        self.boxes = _array(owner, "boxes", self.boxes, (7,), np.float64)
-        _check_rows(
-            owner,
-            names=self.names,
-            truncation=self.truncation,
-            occlusion=self.occlusion,
-            bbox=self.bbox,
-            boxes=self.boxes,
-        )
+        owner = _read_fields(self, {"truncation": (), "occlusion": (), "bbox": (4,), "boxes": (7,)})
+        self.occlusion = self.occlusion.astype(np.int64)
         cared = np.array([n.lower() != DONT_CARE for n in self.names], dtype=bool)
         _check_finite(owner, "bbox", self.bbox)
         _check_finite(owner, "boxes", self.boxes, rows=cared)
@@ -145,15 +145,9 @@ class KittiDetections:
     scores: np.ndarray
 
     def __post_init__(self):
-        owner = "KittiDetections"
-        self.names = np.asarray([str(n) for n in self.names], dtype=object)
-        self.bbox = _array(owner, "bbox", self.bbox, (4,), np.float64)
-        self.boxes = _array(owner, "boxes", self.boxes, (7,), np.float64)
-        self.scores = _array(owner, "scores", self.scores, (), np.float64)
-        _check_rows(owner, names=self.names, bbox=self.bbox, boxes=self.boxes, scores=self.scores)
-        _check_finite(owner, "bbox", self.bbox)
-        _check_finite(owner, "boxes", self.boxes)
-        _check_finite(owner, "scores", self.scores)
+        owner = _read_fields(self, {"bbox": (4,), "boxes": (7,), "scores": ()})
+        for name in ("bbox", "boxes", "scores"):
+            _check_finite(owner, name, getattr(self, name))
 
 
 def camera_box_to_eval_box(location, dimensions, rotation_y) -> np.ndarray:
