@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from .configtools import ConfigError, read_yaml
+from .configtools import ConfigError, named_yaml, read_yaml
 
 ABLATION_DIR = Path(__file__).resolve().parents[1] / "configs" / "ablations"
 TRAIN_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "train.py"
@@ -73,11 +73,7 @@ def table_path(name: str | Path) -> Path:
     path = Path(name)
     if path.suffix in (".yaml", ".yml"):
         return path
-    candidate = ABLATION_DIR / f"{name}.yaml"
-    if not candidate.is_file():
-        known = sorted(p.stem for p in ABLATION_DIR.glob("*.yaml"))
-        raise ConfigError(f"no ablation table {name!r}; known: {', '.join(known)} (or give a YAML path)")
-    return candidate
+    return named_yaml(ABLATION_DIR, name, "ablation table", known_as="known")
 
 
 def load_table(name: str | Path) -> Table:

@@ -25,7 +25,9 @@ from typing import Literal
 
 import yaml
 
-from .configtools import ConfigError, apply_overrides, merge_overrides, read_yaml, to_dict
+# ConfigError is part of this module's API (callers import it from here with load_config).
+from .configtools import ConfigError as ConfigError
+from .configtools import apply_overrides, merge_overrides, named_yaml, read_yaml, to_dict
 from .data.config import DataConfig
 from .data.frame import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
 
@@ -49,6 +51,21 @@ ANCHOR_IOU_DEFAULTS = {"vehicle": (0.6, 0.45), "pedestrian": (0.5, 0.35), "cycli
 def _positive(name: str, value: float):
     if not value > 0 or not math.isfinite(value):
         raise ValueError(f"{name} must be a positive number, got {value}")
+
+
+def _positive_counts(config, *names: str) -> None:
+    """Raises unless each named field of ``config`` is at least 1 (``"x_bins and z_bins must be
+    positive, got 512, 0"``)."""
+    values = [getattr(config, name) for name in names]
+    if min(values) < 1:
+        raise ValueError(f"{' and '.join(names)} must be positive, got {', '.join(map(str, values))}")
+
+
+def _check_rows_over_z(grid, columns: str) -> None:
+    """The checks of a view grid whose rows cover ``grid.z_range`` (metres, low < high) in
+    ``grid.z_bins`` rows and whose columns number ``getattr(grid, columns)``."""
+    _range("z_range", grid.z_range)
+    _positive_counts(grid, columns, "z_bins")
 
 
 def _one_of(name: str, value: str, known) -> None:
@@ -150,9 +167,7 @@ class CylindricalGridConfig:
     z_bins: int = 100
 
     def validate(self):
-        _range("z_range", self.z_range)
-        if self.azimuth_bins < 1 or self.z_bins < 1:
-            raise ValueError(f"azimuth_bins and z_bins must be positive, got {self.azimuth_bins}, {self.z_bins}")
+        _check_rows_over_z(self, columns="azimuth_bins")
 
 
 @dataclass(frozen=True)
@@ -184,10 +199,7 @@ class SphericalGridConfig:
         lo, hi = self.inclination_range_deg
         if lo < 0 or hi > 180:
             raise ValueError(f"inclination_range_deg must lie in [0, 180] degrees from +z, got {[lo, hi]}")
-        if self.azimuth_bins < 1 or self.inclination_bins < 1:
-            raise ValueError(
-                f"azimuth_bins and inclination_bins must be positive, got {self.azimuth_bins}, {self.inclination_bins}"
-            )
+        _positive_counts(self, "azimuth_bins", "inclination_bins")
         if not math.isfinite(self.sensor_height):
             raise ValueError(f"sensor_height must be a finite number of metres, got {self.sensor_height}")
 
@@ -203,9 +215,7 @@ class XzGridConfig:
     z_bins: int = 60
 
     def validate(self):
-        _range("z_range", self.z_range)
-        if self.x_bins < 1 or self.z_bins < 1:
-            raise ValueError(f"x_bins and z_bins must be positive, got {self.x_bins}, {self.z_bins}")
+        _check_rows_over_z(self, columns="x_bins")
 
 
 @dataclass(frozen=True)
@@ -629,11 +639,7 @@ def preset_path(name_or_path: str | Path) -> Path:
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") or path.exists():
         return path
-    candidate = CONFIG_DIR / f"{name_or_path}.yaml"
-    if not candidate.is_file():
-        known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
-        raise ConfigError(f"no preset {name_or_path!r}; known presets: {', '.join(known)} (or give a YAML path)")
-    return candidate
+    return named_yaml(CONFIG_DIR, name_or_path, "preset", known_as="known presets")
 
 
 def load_config(preset: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:

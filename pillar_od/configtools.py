@@ -280,6 +280,17 @@ def merge_overrides(assignments) -> dict:
     return merged
 
 
+def named_yaml(folder: Path, name: str | Path, what: str, known_as: str) -> Path:
+    """``folder/<name>.yaml``; raises :class:`ConfigError` listing the names known there (its
+    YAML files' stems) when there is none: ``no <what> 'x'; <known_as>: a, b (or give a YAML
+    path)``."""
+    candidate = folder / f"{name}.yaml"
+    if not candidate.is_file():
+        known = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(f"no {what} {name!r}; {known_as}: {', '.join(known)} (or give a YAML path)")
+    return candidate
+
+
 def read_yaml(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
