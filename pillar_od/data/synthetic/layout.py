@@ -57,10 +57,15 @@ class _Plan:
         corners lie beyond any sensor range that the extent is made for)."""
         return x * x + y * y <= self.half_extent * self.half_extent
 
-    def add(self, group: int, x, y, heading, length, width, margin, build) -> None:
+    def add(self, group: int, x, y, heading, footprint, margin, build) -> None:
+        """A candidate at ``(x, y)`` (metres) turned by ``heading`` (radians) whose
+        ``footprint`` ``(length, width)`` (metres), inflated by ``margin`` on every side, must
+        not overlap another's; ``build(builder, rng)`` adds it once kept (None: keep the space
+        free). Labelled objects outside :meth:`inside` are dropped at once."""
         x, y = float(x), float(y)
         if group in LABELLED_GROUPS and not self.inside(x, y):
             return
+        length, width = footprint
         self.items.append(_Candidate(group, x, y, float(heading), length + 2 * margin, width + 2 * margin, build))
 
     def resolve(self) -> list[_Candidate]:
@@ -81,6 +86,20 @@ def _kerb_piece(
 ) -> Callable[[SceneBuilder, np.random.Generator], object]:
     """Adds one kerb segment (bound now, built after the checked objects)."""
     return lambda builder, rng: builder.add_kerb(x, y, heading, length)
+
+
+def _wall_piece(
+    x: float, y: float, heading: float, length: float, height: float
+) -> Callable[[SceneBuilder, np.random.Generator], object]:
+    """Adds one wall piece ``length`` x 0.3 m, ``height`` m high (bound now, built once kept)."""
+    return lambda builder, rng: builder.add_wall(x, y, heading, length, height)
+
+
+def _bush_piece(
+    x: float, y: float, heading: float, length: float
+) -> Callable[[SceneBuilder, np.random.Generator], object]:
+    """Adds one piece of hedge ``length`` m long (bound now, built once kept)."""
+    return lambda builder, rng: builder.add_bush(x, y, heading, length, rng=rng)
 
 
 def _u(rng, low: float, high: float) -> float:
@@ -200,16 +219,7 @@ def _vehicle_kind(rng, mix, parked: bool) -> str:
 
 
 def _vehicle(plan: _Plan, group: int, kind: str, x: float, y: float, heading: float, size, rng) -> None:
-    plan.add(
-        group,
-        x,
-        y,
-        heading,
-        size[0],
-        size[1],
-        0.15,
-        lambda b, r, a=(x, y, heading, kind, size): b.add_vehicle(*a, rng=r),
-    )
+    plan.add(group, x, y, heading, size[:2], 0.15, lambda b, r, a=(x, y, heading, kind, size): b.add_vehicle(*a, rng=r))
 
 
 def _lane_traffic(plan: _Plan, road: Road, config: SceneConfig, busy: float, rng) -> None:
@@ -313,8 +323,7 @@ def _building(plan: _Plan, road: Road, side: int, v0: float, s: float, length: f
         x,
         y,
         heading,
-        length,
-        depth,
+        (length, depth),
         0.0,
         lambda b, r, a=(x, y, heading, length, depth, height): b.add_building(*a, rng=r),
     )
@@ -323,34 +332,22 @@ def _building(plan: _Plan, road: Road, side: int, v0: float, s: float, length: f
 def _wall(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
     height = _u(rng, 0.8, 2.4)
     pieces = max(1, int(math.ceil(length / 8.0)))  # short pieces follow the ground
-    for k in range(pieces):
-        x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.15))
-        plan.add(
-            GROUP_INFRA,
-            x,
-            y,
-            road.heading,
-            length / pieces,
-            0.3,
-            0.0,
-            lambda b, r, a=(x, y, road.heading, length / pieces, height): b.add_wall(*a),
-        )
+    piece = length / pieces
+    for x, y in _piece_centres(road, s, length, pieces, side * (v0 + 0.15)):
+        plan.add(GROUP_INFRA, x, y, road.heading, (piece, 0.3), 0.0, _wall_piece(x, y, road.heading, piece, height))
 
 
 def _hedge(plan: _Plan, road: Road, side: int, v0: float, s: float, length: float, rng) -> None:
     pieces = max(1, int(length / 4.0))
-    for k in range(pieces):
-        x, y = road.point(s + (k + 0.5) * length / pieces, side * (v0 + 0.6))
-        plan.add(
-            GROUP_INFRA,
-            x,
-            y,
-            road.heading,
-            length / pieces,
-            1.2,
-            0.0,
-            lambda b, r, a=(x, y, road.heading, length / pieces): b.add_bush(*a, rng=r),
-        )
+    piece = length / pieces
+    for x, y in _piece_centres(road, s, length, pieces, side * (v0 + 0.6)):
+        plan.add(GROUP_INFRA, x, y, road.heading, (piece, 1.2), 0.0, _bush_piece(x, y, road.heading, piece))
+
+
+def _piece_centres(road: Road, s: float, length: float, pieces: int, v: float) -> list[tuple[float, float]]:
+    """``(x, y)`` centres (metres) of ``pieces`` equal pieces of ``[s, s + length]`` along
+    ``road`` at the offset ``v`` from its centre line."""
+    return [road.point(s + (k + 0.5) * length / pieces, v) for k in range(pieces)]
 
 
 def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, rng) -> None:
@@ -372,7 +369,7 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
                 x, y = road.point(s, side * (kerb + _u(rng, 0.5, 1.0)))
                 if x * x + y * y < 64.0:  # a crown must not enclose the sensor
                     continue
-                plan.add(GROUP_INFRA, x, y, 0.0, 0.45, 0.45, 0.05, lambda b, r, a=(x, y): b.add_tree(*a, rng=r))
+                plan.add(GROUP_INFRA, x, y, 0.0, (0.45, 0.45), 0.05, lambda b, r, a=(x, y): b.add_tree(*a, rng=r))
             for _ in range(int(rng.poisson(config.poles_per_100m * length / 100.0))):
                 s = _u(rng, lo, hi)
                 x, y = road.point(s, side * (kerb + _u(rng, 0.3, 0.6)))
@@ -385,8 +382,7 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
                     x,
                     y,
                     0.0,
-                    0.3,
-                    0.3,
+                    (0.3, 0.3),
                     0.05,
                     lambda b, r, a=(x, y, height, arm, sign): b.add_pole(*a, rng=r),
                 )
@@ -400,8 +396,7 @@ def _pavement(plan: _Plan, road: Road, roads, config: SceneConfig, busy: float, 
                     x,
                     y,
                     heading,
-                    size[0],
-                    size[1],
+                    size[:2],
                     0.05,
                     lambda b, r, a=(kind, x, y, heading, size): b.add_clutter(*a),
                 )
@@ -431,8 +426,7 @@ def _pedestrian(plan: _Plan, x: float, y: float, heading: float, rng) -> None:
         x,
         y,
         heading,
-        size[0],
-        size[1],
+        size[:2],
         0.05,
         lambda b, r, a=(x, y, heading, size, gait): b.add_pedestrian(*a, rng=r),
     )
@@ -462,14 +456,7 @@ def _crossings_and_cyclists(plan: _Plan, road: Road, config: SceneConfig, busy: 
         size = objects.sample_cyclist_size(rng)
         x, y = road.point(s, v)
         plan.add(
-            GROUP_CYCLIST,
-            x,
-            y,
-            heading,
-            size[0],
-            size[1],
-            0.1,
-            lambda b, r, a=(x, y, heading, size): b.add_cyclist(*a, rng=r),
+            GROUP_CYCLIST, x, y, heading, size[:2], 0.1, lambda b, r, a=(x, y, heading, size): b.add_cyclist(*a, rng=r)
         )
 
 
@@ -481,7 +468,7 @@ def generate_scene(config: SceneConfig, rng: np.random.Generator) -> Scene:
     roads = _make_roads(config, rng)
     builder = SceneBuilder(ground=ground, roads=list(roads), terrain_reflectivity=_u(rng, 0.12, 0.35))
     plan = _Plan(h)
-    plan.add(GROUP_EGO, 0.0, 0.0, 0.0, EGO_SIZE[0], EGO_SIZE[1], 0.3, None)
+    plan.add(GROUP_EGO, 0.0, 0.0, 0.0, EGO_SIZE, 0.3, None)
     for road in roads:
         _frontage(plan, road, roads, config, busy, rng)
         _pavement(plan, road, roads, config, busy, rng)
