@@ -117,6 +117,12 @@ def _add_parts(
         )
 
 
+def _label_box(x: float, y: float, ground_z: float, length: float, width: float, height: float, heading: float):
+    """``[7]`` float64 label box ``(x, y, ground_z + height / 2, length, width, height,
+    heading)`` of an object standing on the ground at ``(x, y, ground_z)``."""
+    return np.array([x, y, ground_z + height / 2, length, width, height, heading])
+
+
 def _slab(x0, x1, y_half, z0, z1, y_center=0.0):
     """Centre and half size of an axis-aligned part spanning [x0, x1] x ±y_half x [z0, z1]."""
     return ((x0 + x1) / 2, y_center, (z0 + z1) / 2), ((x1 - x0) / 2, y_half, (z1 - z0) / 2)
@@ -215,7 +221,7 @@ def add_vehicle(
             owner=owner,
             heading_sincos=heading_sincos,
         )
-    return np.array([x, y, ground_z + height / 2, length, width, height, heading])
+    return _label_box(x, y, ground_z, length, width, height, heading)
 
 
 def add_pedestrian(
@@ -267,7 +273,7 @@ def add_pedestrian(
     pitch = (sin, cos)
     refl = [0.25] + [cloth] * 5
     _add_parts(buffer, base, heading, centers, halves, pitch, material=OPAQUE, reflectivity=refl, owner=owner)
-    return np.array([x, y, ground_z + height / 2, length, width, height, heading])
+    return _label_box(x, y, ground_z, length, width, height, heading)
 
 
 def add_cyclist(
@@ -286,7 +292,6 @@ def add_cyclist(
     base = (x, y, ground_z + height / 2)
     paint, cloth = _uniform(rng, 0.1, 0.5), _uniform(rng, 0.1, 0.5)
     bar_half = min(0.3, width / 2 - m)
-    heading_sincos = sincos_scalar(heading)
     # Spoked wheels: thin sparse discs (a tyre and a few spokes return, most rays pass).
     _add_parts(
         buffer,
@@ -299,7 +304,6 @@ def add_cyclist(
         reflectivity=0.1,
         density=0.35,
         owner=owner,
-        heading_sincos=heading_sincos,
     )
     centers = [(0.0, 0.0, bottom + radius + 0.2), (hub - 0.08, 0.0, bottom + 1.0)]
     halves = [(hub, 0.025, 0.13), (0.03, bar_half, 0.03)]
@@ -333,18 +337,9 @@ def add_cyclist(
         limb(hip, pedal, 0.13, side * 0.11)
         limb(shoulder, (hub - 0.1, bottom + 1.0), 0.08, side * min(0.2, bar_half - 0.04))
     _add_parts(
-        buffer,
-        base,
-        heading,
-        centers,
-        halves,
-        (pitch_sin, pitch_cos),
-        material=OPAQUE,
-        reflectivity=refl,
-        owner=owner,
-        heading_sincos=heading_sincos,
+        buffer, base, heading, centers, halves, (pitch_sin, pitch_cos), material=OPAQUE, reflectivity=refl, owner=owner
     )
-    return np.array([x, y, ground_z + height / 2, length, width, height, heading])
+    return _label_box(x, y, ground_z, length, width, height, heading)
 
 
 # Distractors: not labelled (owner -1).
