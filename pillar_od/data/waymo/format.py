@@ -39,20 +39,20 @@ from ..errors import DataError
 
 FORMAT_VERSION = 1
 
-_POINT_ARRAYS = {
-    "points": (np.float32, (3,)),
-    "intensity": (np.float32, ()),
-    "elongation": (np.float32, ()),
-    "no_label_zone": (np.bool_, ()),
-    "laser": (np.uint8, ()),
-    "return_index": (np.uint8, ()),
-}
-_BOX_ARRAYS = {
-    "boxes": (np.float32, (7,)),
-    "types": (np.int8, ()),
-    "num_lidar_points_in_box": (np.int32, ()),
-    "difficulty": (np.int8, ()),
-    "object_ids": (np.str_, ()),
+# The per-object arrays of a frame, as in the table above: dtype and shape, whose first entry
+# names what has a row ("N": a point, "M": a box); the arrays of a letter have as many rows.
+_ARRAYS = {
+    "points": (np.float32, ("N", 3)),
+    "intensity": (np.float32, ("N",)),
+    "elongation": (np.float32, ("N",)),
+    "no_label_zone": (np.bool_, ("N",)),
+    "laser": (np.uint8, ("N",)),
+    "return_index": (np.uint8, ("N",)),
+    "boxes": (np.float32, ("M", 7)),
+    "types": (np.int8, ("M",)),
+    "num_lidar_points_in_box": (np.int32, ("M",)),
+    "difficulty": (np.int8, ("M",)),
+    "object_ids": (np.str_, ("M",)),
 }
 
 
@@ -81,15 +81,17 @@ class WaymoFrameRecord:
         return f"{self.segment}_{self.timestamp_micros}"
 
     def __post_init__(self):
-        for group in (_POINT_ARRAYS, _BOX_ARRAYS):
+        for rows in ("N", "M"):
+            group = [name for name, (_, shape) in _ARRAYS.items() if shape[0] == rows]
             lengths = set()
-            for name, (dtype, tail) in group.items():
+            for name in group:
+                dtype, (_, *tail) = _ARRAYS[name]
                 value = np.asarray(getattr(self, name))
                 if value.dtype.kind == "U" and dtype is np.str_:
                     pass
                 else:
                     value = value.astype(dtype, copy=False)
-                if value.ndim != 1 + len(tail) or value.shape[1:] != tail:
+                if value.ndim != 1 + len(tail) or value.shape[1:] != tuple(tail):
                     raise ValueError(
                         f"WaymoFrameRecord.{name} must be [n{', ' if tail else ''}{', '.join(map(str, tail))}], got {value.shape}"
                     )
