@@ -47,11 +47,7 @@ def _nms(boxes, scores, labels, iou_threshold, iou_type, max_output):
 
 
 def nms_rotated(
-    boxes: torch.Tensor,
-    scores: torch.Tensor,
-    iou_threshold: float,
-    iou_type: str = "3d",
-    max_output: int | None = None,
+    boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float, iou_type: str = "3d", max_output: int | None = None
 ) -> torch.Tensor:
     """Greedy NMS of rotated boxes.
 
