@@ -236,6 +236,13 @@ def to_dict(config) -> dict:
     return plain(config)
 
 
+def field_values(config, *, exclude: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``{name: value}`` of the dataclass ``config``'s own fields but ``exclude`` (values as
+    they are: not copied or converted, unlike ``dataclasses.asdict``), e.g. to pass a config
+    section on as the keyword arguments of the same names."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name not in exclude}
+
+
 def parse_assignment(text: str) -> dict:
     """``"a.b.c=value"`` -> ``{"a": {"b": {"c": value}}}`` with ``value`` read as YAML
     (so ``[1, 2]``, ``true``, ``null``, ``0.5`` work)."""
@@ -271,6 +278,17 @@ def merge_overrides(assignments) -> dict:
     for text in assignments:
         merge(merged, parse_assignment(text))
     return merged
+
+
+def named_yaml(folder: Path, name: str | Path, what: str, known_as: str) -> Path:
+    """``folder/<name>.yaml``; raises :class:`ConfigError` listing the names known there (its
+    YAML files' stems) when there is none: ``no <what> 'x'; <known_as>: a, b (or give a YAML
+    path)``."""
+    candidate = folder / f"{name}.yaml"
+    if not candidate.is_file():
+        known = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(f"no {what} {name!r}; {known_as}: {', '.join(known)} (or give a YAML path)")
+    return candidate
 
 
 def read_yaml(path: str | Path) -> dict:
