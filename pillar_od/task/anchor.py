@@ -52,7 +52,7 @@ import pillar_ext
 from ..config import Config, ModelConfig
 from ..data.frame import Batch
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
-from .box_coder import BoxCoder
+from .box_coder import BoxCoder, Reference
 from .decode import Detections, nms_per_class, top_candidates
 from .pillar import ConvBranch, init_prediction_layers
 
@@ -228,13 +228,14 @@ def assign_anchor_targets(
         positive_box = torch.zeros(0, dtype=torch.int64, device=device)
     anchor = anchors[positive_index % n_a]
     owner_boxes = boxes[positive_box]
-    reg = coder.encode_rows(owner_boxes, anchor[:, :2], anchor_priors(anchor), heading_reference=anchor[:, 6])
+    reg = coder.encode_rows(owner_boxes, anchor_reference(anchor))
     return AnchorTargets(cls=cls, cls_weight=cls_weight, positive_index=positive_index, reg=reg, boxes=owner_boxes)
 
 
-def anchor_priors(anchors: torch.Tensor) -> torch.Tensor:
-    """``[N, 4]`` ``(l, w, h, z)`` of ``anchors [N, 7]``: the per-row prior of the box coder."""
-    return torch.cat([anchors[:, 3:6], anchors[:, 2:3]], dim=1)
+def anchor_reference(anchors: torch.Tensor) -> Reference:
+    """The box coder's reference of ``anchors [N, 7]``: their positions, their own sizes and
+    centre heights ``(l, w, h, z)`` as the priors, their headings."""
+    return Reference(anchors[:, :2], torch.cat([anchors[:, 3:6], anchors[:, 2:3]], dim=1), heading=anchors[:, 6])
 
 
 class AnchorTask(DetectionTask):
@@ -282,7 +283,5 @@ class AnchorTask(DetectionTask):
         values, anchor_index, _ = top_candidates(torch.sigmoid(logits), 1, self.config.decode)
         class_index = anchor_index // a % k
         anchor = anchors[anchor_index]
-        boxes = self.coder.decode_rows(
-            reg[anchor_index], anchor[:, :2], anchor_priors(anchor), heading_reference=anchor[:, 6]
-        )
+        boxes = self.coder.decode_rows(reg[anchor_index], anchor_reference(anchor))
         return nms_per_class(boxes, values, class_index, self.config.model.classes, self.config.decode)

@@ -28,12 +28,35 @@ untrained network cannot overflow.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from ..geometry import wrap_angle
 from .heading import HeadingCoder, heading_coder
 
 POSITION_SCALES = ("diagonal", "size", "metres")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What each of P boxes is written relative to.
+
+    Attributes:
+        xy: ``[P, 2]`` the reference position (x, y metres): a cell's centre, an anchor's or
+            a point's position.
+        priors: ``[P, 4]`` ``(l_p, w_p, h_p, z_p)`` metres: the class prior's, or an anchor's
+            own size and centre height.
+        z_top: ``[P]`` the highest return over each reference cell (-inf for none) when the
+            z reference is the points'; None otherwise.
+        heading: ``[P]`` radians, an anchor's heading: then the heading form encodes the
+            residual ``wrap(theta - heading)`` instead of theta (SECOND's residual).
+    """
+
+    xy: torch.Tensor
+    priors: torch.Tensor
+    z_top: torch.Tensor | None = None
+    heading: torch.Tensor | None = None
 
 
 class BoxCoder:
@@ -84,7 +107,7 @@ class BoxCoder:
         [P, 2]`` (x, y metres) for classes ``class_index [P]`` (into the priors); ``z_top [P]``
         the highest return over each reference cell (-inf for none) when the z reference is
         the points'."""
-        return self.encode_rows(boxes, reference, self._priors(class_index), z_top)
+        return self.encode_rows(boxes, Reference(reference, self._priors(class_index), z_top))
 
     def decode(
         self,
@@ -95,52 +118,37 @@ class BoxCoder:
     ) -> torch.Tensor:
         """Boxes ``[P, 7]`` (float32, heading in [-pi, pi]) from ``values [P, channels]``;
         the inverse of :meth:`encode`."""
-        return self.decode_rows(values, reference, self._priors(class_index), z_top)
+        return self.decode_rows(values, Reference(reference, self._priors(class_index), z_top))
 
-    def encode_rows(
-        self,
-        boxes: torch.Tensor,
-        reference: torch.Tensor,
-        priors: torch.Tensor,
-        z_top: torch.Tensor | None = None,
-        heading_reference: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """:meth:`encode` against a prior per row: ``priors [P, 4]`` ``(l_p, w_p, h_p, z_p)``
-        (an anchor's own size and centre height) instead of the class table's. With
-        ``heading_reference [P]`` (radians; an anchor's heading) the heading form encodes the
-        residual ``wrap(theta - heading_reference)`` instead of theta (SECOND's residual)."""
+    def encode_rows(self, boxes: torch.Tensor, ref: Reference) -> torch.Tensor:
+        """:meth:`encode` against a :class:`Reference` per row (an anchor's own prior and
+        heading instead of the class table's prior)."""
+        priors = ref.priors
         scale = self._scale(priors)
         offsets = torch.stack(
             [
-                (boxes[:, 0] - reference[:, 0]) / scale[:, 0],
-                (boxes[:, 1] - reference[:, 1]) / scale[:, 1],
-                (boxes[:, 2] - self._z_reference(priors, z_top)) / priors[:, 2],
+                (boxes[:, 0] - ref.xy[:, 0]) / scale[:, 0],
+                (boxes[:, 1] - ref.xy[:, 1]) / scale[:, 1],
+                (boxes[:, 2] - self._z_reference(priors, ref.z_top)) / priors[:, 2],
                 torch.log(boxes[:, 3] / priors[:, 0]),
                 torch.log(boxes[:, 4] / priors[:, 1]),
                 torch.log(boxes[:, 5] / priors[:, 2]),
             ],
             dim=1,
         )
-        theta = boxes[:, 6] if heading_reference is None else wrap_angle(boxes[:, 6] - heading_reference)
+        theta = boxes[:, 6] if ref.heading is None else wrap_angle(boxes[:, 6] - ref.heading)
         return torch.cat([offsets, self.heading.encode(theta)], dim=1)
 
-    def decode_rows(
-        self,
-        values: torch.Tensor,
-        reference: torch.Tensor,
-        priors: torch.Tensor,
-        z_top: torch.Tensor | None = None,
-        heading_reference: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+    def decode_rows(self, values: torch.Tensor, ref: Reference) -> torch.Tensor:
         """The inverse of :meth:`encode_rows` (boxes ``[P, 7]`` float32, heading in [-pi, pi])."""
         values = values.float()
-        scale = self._scale(priors)
-        xy = reference + values[:, :2] * scale
-        z = self._z_reference(priors, z_top) + values[:, 2] * priors[:, 2]
+        priors = ref.priors
+        xy = ref.xy + values[:, :2] * self._scale(priors)
+        z = self._z_reference(priors, ref.z_top) + values[:, 2] * priors[:, 2]
         size = priors[:, :3] * torch.exp(values[:, 3:6].clamp(-4.0, 4.0))
         theta = self.heading.decode(values[:, 6:])
-        if heading_reference is not None:
-            theta = wrap_angle(theta + heading_reference)
+        if ref.heading is not None:
+            theta = wrap_angle(theta + ref.heading)
         return torch.cat([xy, z[:, None], size, theta[:, None]], dim=1)
 
     def difference(self, prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

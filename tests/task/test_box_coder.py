@@ -11,6 +11,7 @@ import torch
 from pillar_od.config import ClassConfig
 from pillar_od.geometry import wrap_angle
 from pillar_od.task import BoxCoder, ClassTable
+from pillar_od.task.box_coder import Reference
 from pillar_od.task.heading import HEADING_CODERS, heading_coder
 
 VEHICLE = ClassTable((ClassConfig(name="vehicle", center_z=0.5),))
@@ -137,21 +138,22 @@ def test_per_row_priors_and_heading_reference_round_trip_and_match_the_class_pat
     coder = BoxCoder(VEHICLE.priors, heading)
     index = torch.zeros(40, dtype=torch.int64)
     assert torch.equal(
-        coder.encode_rows(boxes, reference, VEHICLE.priors[index]), coder.encode(boxes, reference, index)
+        coder.encode_rows(boxes, Reference(reference, VEHICLE.priors[index])), coder.encode(boxes, reference, index)
     )
 
     g = torch.Generator().manual_seed(4)
     priors = torch.cat([torch.rand(40, 3, generator=g) + 0.5, torch.rand(40, 1, generator=g)], dim=1)
     anchor_heading = torch.where(torch.arange(40) % 2 == 0, 0.0, math.pi / 2)
-    values = coder.encode_rows(boxes, reference, priors, heading_reference=anchor_heading)
+    anchor = Reference(reference, priors, heading=anchor_heading)
+    values = coder.encode_rows(boxes, anchor)
     torch.testing.assert_close(values[:, 3], torch.log(boxes[:, 3] / priors[:, 0]))
     torch.testing.assert_close(values[:, 2], (boxes[:, 2] - priors[:, 3]) / priors[:, 2])
     torch.testing.assert_close(values[:, 6:], coder.heading.encode(wrap_angle(boxes[:, 6] - anchor_heading)))
-    decoded = coder.decode_rows(values, reference, priors, heading_reference=anchor_heading)
+    decoded = coder.decode_rows(values, anchor)
     torch.testing.assert_close(decoded[:, :6], boxes[:, :6], atol=1e-5, rtol=1e-5)
     assert wrap_angle(decoded[:, 6] - boxes[:, 6]).abs().max() < 1e-4
     # A box on its anchor's heading leaves a zero heading residual.
     on_anchor = boxes.clone()
     on_anchor[:, 6] = anchor_heading
-    residual = coder.encode_rows(on_anchor, reference, priors, heading_reference=anchor_heading)[:, 6:]
+    residual = coder.encode_rows(on_anchor, anchor)[:, 6:]
     torch.testing.assert_close(residual, coder.heading.encode(torch.zeros(40)).expand_as(residual), atol=1e-6, rtol=0)
