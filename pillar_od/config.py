@@ -529,8 +529,9 @@ class LossConfig:
     # Boxes with fewer LiDAR points than this are not learnt: their cells count neither as
     # positive nor as negative (the evaluator drops boxes without points likewise).
     min_box_points: int = 1
-    # Per regressed value weights of the SmoothL1 term (dx, dy, dz, dl, dw, dh, then the
-    # heading form's values); empty: all 1.
+    # Per regressed value weights of the SmoothL1 term: the six offsets (dx, dy, dz, dl, dw,
+    # dh; the heading's values then weigh 1) or every value (those, then the heading form's);
+    # empty: all 1.
     code_weights: tuple[float, ...] = ()
     # Weight of the IoU branch's cross-entropy (model.head.iou_score).
     iou_weight: float = 1.0

@@ -66,12 +66,19 @@ def regression_sum(
 
 
 def code_weights(config: Config, coder: BoxCoder) -> torch.Tensor | None:
-    """``[R]`` float32 ``config.loss.code_weights`` for ``coder``'s values, None when unset;
-    raises naming the key when their number does not match ``coder.channels``."""
-    weights = config.loss.code_weights
-    if weights and len(weights) != coder.channels:
+    """``[R]`` float32 ``config.loss.code_weights`` for ``coder``'s values, None when unset.
+
+    The weights name either the six offsets ``(dx, dy, dz, dl, dw, dh)``, the heading form's
+    values then weighted 1 (so one preset serves every heading form), or every one of the
+    coder's values. Raises naming the key for any other number of entries."""
+    weights = list(config.loss.code_weights)
+    if not weights:
+        return None
+    if len(weights) == 6:
+        weights += [1.0] * (coder.channels - 6)
+    if len(weights) != coder.channels:
         raise ValueError(
-            f"loss.code_weights has {len(weights)} entries, the {config.model.head.heading} head regresses "
-            f"{coder.channels} values (dx, dy, dz, dl, dw, dh, heading...)"
+            f"loss.code_weights has {len(weights)} entries, expected 6 (dx, dy, dz, dl, dw, dh) or the "
+            f"{coder.channels} values the {config.model.head.heading} head regresses (those and the heading's)"
         )
-    return torch.tensor(weights, dtype=torch.float32) if weights else None
+    return torch.tensor(weights, dtype=torch.float32)
