@@ -12,17 +12,26 @@
 # over most of a short run), the axis_sincos heading (vehicle BEV AP 0.535 against 0.477 for
 # sincos and 0.163 for the paper's direct form after 3,000 steps; tools/compare_headings.py).
 # train.max_minutes fits the 4,000-step schedule into 13 minutes on a slower machine.
+#
+# Tuned for 3D boxes (docs/results.md, "3D box quality"): x, y offsets in metres (the paper's
+# equations; the prior's diagonal put SmoothL1's quadratic zone at +-0.54 m and cost 29 BEV
+# points), the LiDAR height map beside the head's input and z, height weighted x3 in the
+# regression (the backbone alone carried too little absolute height: z was near the prior's),
+# and weighted box fusion after NMS (each kept box the score-weighted mean of its cluster).
 model:
   preset: narrow  # configs/models/narrow.yaml: the widths and depths of the narrow network
   classes:
     - {name: vehicle, center_z: 0.75}
   grid: {x_range: [-34, 34], y_range: [-34, 34], z_range: [-2, 4], shape: [136, 136]}
   cylindrical: {z_range: [-2, 4]}
-  head: {heading: axis_sincos}
+  head: {heading: axis_sincos, position_scale: metres, height_features: true}
 data:
   synthetic: {val_frames: 100}
   augment: {rotation_max: 0.2}
   num_workers: 1
+loss:
+  code_weights: [1, 1, 3, 1, 1, 3]  # dx dy dz dl dw dh (the heading's values weigh 1)
+decode: {box_fusion_iou: 0.5}
 train:
   batch_size: 1
   steps: 4000
