@@ -215,9 +215,12 @@ def test_ctrl_c_within_a_step_ends_that_step_with_a_checkpoint_and_resumes_exact
         return loss
 
     monkeypatch.setattr(training, "compute_loss", loss_then_ctrl_c)
+    # What was installed before (Python's default_int_handler, or SIG_IGN in a process started
+    # in the background of a non-interactive shell).
+    before = signal.getsignal(signal.SIGINT)
     result = training.train(load_config("synthetic_tiny", BUDGET_RUN), tmp_path / "run", clock=fake_clock(1.0))
     assert (result.stopped, result.step, result.exit_code, result.evaluation) == ("interrupted", 13, 130, None)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
     assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 13
     monkeypatch.setattr(training, "compute_loss", real_loss)
 
@@ -281,7 +284,7 @@ def test_missing_tensorboard_warns_and_training_goes_on(tmp_path, monkeypatch):
 
 
 def test_deferred_interrupts_wait_for_the_loop_and_a_second_ctrl_c_stops_at_once():
-    before = signal.getsignal(signal.SIGTERM)
+    before, before_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     with training.DeferredInterrupt() as interrupt:
         os.kill(os.getpid(), signal.SIGTERM)  # a preemption notice: noted, not raised
         assert interrupt.signal == signal.SIGTERM
@@ -289,5 +292,5 @@ def test_deferred_interrupts_wait_for_the_loop_and_a_second_ctrl_c_stops_at_once
         assert interrupt.signal == signal.SIGINT
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)  # pressed twice: stop now
-    assert signal.getsignal(signal.SIGTERM) is before and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGTERM) is before and signal.getsignal(signal.SIGINT) is before_int
     assert training.TrainResult(Path("."), 1, 2, "interrupted", signal=signal.SIGTERM).exit_code == 143
