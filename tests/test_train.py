@@ -73,20 +73,20 @@ def test_a_fresh_run_never_overwrites_an_old_one(tmp_path):
     assert (tmp_path / "run" / "last.pt").exists() and (tmp_path / "run-2" / "last.pt").exists()
 
 
+# A 5,000-step schedule under a 6 s budget, its pace measured over 10 steps.
+PACED_RUN = FAST_RUN + [
+    "train.steps=5000",
+    "train.max_minutes=0.1",
+    "train.calibration_steps=10",
+    "data.num_workers=0",
+    "train.log_every=10",
+]
+
+
 def test_time_budget_shortens_the_schedule_to_fit(tmp_path):
     """With train.max_minutes the run measures its pace and shortens the cosine schedule so
     that it still ends (near lr_end) within the budget, instead of stopping at a high lr."""
-    cfg = load_config(
-        "synthetic_tiny",
-        FAST_RUN
-        + [
-            "train.steps=5000",
-            "train.max_minutes=0.1",
-            "train.calibration_steps=10",
-            "data.num_workers=0",
-            "train.log_every=10",
-        ],
-    )
+    cfg = load_config("synthetic_tiny", PACED_RUN)
     result = training.train(cfg, tmp_path / "run", clock=fake_clock(0.1))
     # Fitted at step 10 (10 x 0.1 s so far, the pace measured from step 2: 0.1 s a step):
     # 10 + int(0.97 x (6 s - 1 s) / 0.1 s) = 58 steps; the next refit (step 250) never comes.
@@ -104,17 +104,7 @@ def test_the_budget_stops_a_run_whose_pace_falls(tmp_path):
     the run stops there with a checkpoint (and is still evaluated)."""
     calls = itertools.count()
     clock = lambda: (lambda k: k * 0.05 if k <= 12 else 0.6 + (k - 12) * 1.0)(next(calls))  # noqa: E731
-    cfg = load_config(
-        "synthetic_tiny",
-        FAST_RUN
-        + [
-            "train.steps=5000",
-            "train.max_minutes=0.1",
-            "train.calibration_steps=10",
-            "data.num_workers=0",
-            "train.log_every=10",
-        ],
-    )
+    cfg = load_config("synthetic_tiny", PACED_RUN)
     result = training.train(cfg, tmp_path / "run", clock=clock)
     assert result.stopped == "out of time"
     assert result.step == 18 < result.total_steps  # 0.6 s at step 12, then 1 s a step: past 6 s at step 18

@@ -109,19 +109,24 @@ GROUND_WINDOW_M = 6.0
 HEIGHT_FEATURES = 6
 
 
-def height_features(points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid) -> torch.Tensor:
+def height_features(
+    points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid, top: torch.Tensor | None = None
+) -> torch.Tensor:
     """``[B, 6, H, W]`` float32 the LiDAR's height map on the output ``grid``, handed to the
     head beside the backbone's features (``HeadConfig.height_features``): per cell whether it
     has returns (1/0), its highest and lowest return, the highest return within
     :data:`ROOF_WINDOW_M` and the lowest within :data:`GROUND_WINDOW_M`, and whether that
     neighbourhood has returns (heights in metres, vehicle frame; 0 where there are none).
+    ``top [B, H * W]``: :func:`highest_returns` of the same points, when already computed.
 
     The backbone's features carry absolute height poorly (a linear probe of the CPU model's
     backbone output explains 9% of the variance of the box centre's z; docs/results.md),
     while the roof and the road around a car fix its z and height to a few centimetres.
     """
     h, w = grid.shape
-    top = _cell_extreme(points, point_batch, batch_size, grid, "amax").view(batch_size, h, w)
+    if top is None:
+        top = highest_returns(points, point_batch, batch_size, grid)
+    top = top.view(batch_size, h, w)
     low = _cell_extreme(points, point_batch, batch_size, grid, "amin").view(batch_size, h, w)
     occupied = torch.isfinite(top)
     roof = _window_max(top, _window_cells(ROOF_WINDOW_M, grid))
@@ -183,7 +188,7 @@ class PillarHead(nn.Module):
         if self.z_from_points:
             z_top = highest_returns(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid)
         if self.height_features:
-            heights = height_features(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid)
+            heights = height_features(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid, z_top)
             features = torch.cat([features, heights.to(features.dtype)], dim=1)
         reg = self.reg(features)
         iou = reg[:, self.box_channels :] if self.iou_score else None
