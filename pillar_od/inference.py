@@ -40,6 +40,10 @@ from .task import Detections, build_task
 # Rows per pass of the input checks (finite, in range, feature mapping): bounds their
 # temporaries to a few tens of MB whatever the cloud's size.
 CHUNK_ROWS = 1 << 20
+#: Default :attr:`Detector.point_chunk`: above this many kept points the network's point-wise
+#: stages run in chunks (a Waymo frame has ~180 k points and never does; an aggregated or
+#: mapped cloud of millions stays within a few GiB: docs/benchmarks.md).
+POINT_CHUNK = 1 << 20
 
 
 def feature_columns(
@@ -72,7 +76,21 @@ def feature_columns(
 class Detector:
     """A trained :class:`PillarOD` with its decoding, in evaluation mode."""
 
-    def __init__(self, model: PillarOD, config: Config, device: torch.device | str | None = None):
+    def __init__(
+        self,
+        model: PillarOD,
+        config: Config,
+        device: torch.device | str | None = None,
+        point_chunk: int | None = POINT_CHUNK,
+    ):
+        """``point_chunk``: clouds with more kept points than this run the network's
+        point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
+        detections, bounded memory); None runs every cloud at once."""
+        if point_chunk is not None and (
+            isinstance(point_chunk, bool) or not isinstance(point_chunk, int) or point_chunk < 1
+        ):
+            raise ValueError(f"point_chunk must be a positive int or None, got {point_chunk!r}")
+        self.point_chunk = point_chunk
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.config = config
         self.task = build_task(config)
@@ -83,7 +101,11 @@ class Detector:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, device: torch.device | str | None = None, use_ema: bool = True
+        cls,
+        path: str | Path,
+        device: torch.device | str | None = None,
+        use_ema: bool = True,
+        point_chunk: int | None = POINT_CHUNK,
     ) -> Detector:
         """Loads a training checkpoint (``tools/train.py``); ``device`` defaults to CUDA when
         available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file."""
@@ -94,7 +116,7 @@ class Detector:
         model.load_state_dict(weights)
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        return cls(model, config, device)
+        return cls(model, config, device, point_chunk)
 
     @torch.no_grad()
     def detect_batch(self, clouds: list[torch.Tensor]) -> list[Detections]:
@@ -105,7 +127,7 @@ class Detector:
         # One cloud (detect()): no concatenated copy of it.
         points = clouds[0].to(self.device) if len(clouds) == 1 else torch.cat([c.to(self.device) for c in clouds])
         point_batch = torch.repeat_interleave(torch.arange(len(clouds)), counts).to(self.device)
-        results = self.task.predict(self.model(points, point_batch, len(clouds)))
+        results = self.task.predict(self.model(points, point_batch, len(clouds), point_chunk=self.point_chunk))
         return [Detections.empty(self.device) if n == 0 else r for r, n in zip(results, counts.tolist())]
 
     @torch.no_grad()

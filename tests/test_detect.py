@@ -220,6 +220,23 @@ def test_detect_tool_maps_features_by_name_and_converts_scale_and_height(checkpo
     np.testing.assert_allclose(boxes, expected.round(4), atol=2e-3)
 
 
+def test_detect_tool_point_chunk_gives_the_same_boxes(checkpoint, cloud, tmp_path, capsys):
+    """--point-chunk bounds memory without changing the boxes; a negative one is refused."""
+    path = tmp_path / "cloud.npy"
+    np.save(path, cloud)
+    results = []
+    for chunk in ("0", "500"):
+        out = tmp_path / f"out{chunk}"
+        args = [str(checkpoint), str(path), "--out", str(out), "--score-threshold", "0", "--device", "cpu"]
+        assert detect.main([*args, "--point-chunk", chunk]) == 0
+        results.append(json.loads((out / "cloud.json").read_text()))
+    assert len(cloud) > 2 * 500 and len(results[0]["boxes"]) > 0
+    np.testing.assert_allclose(results[1]["boxes"], results[0]["boxes"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(results[1]["scores"], results[0]["scores"], rtol=1e-5, atol=1e-6)
+    assert detect.main([str(checkpoint), str(path), "--device", "cpu", "--point-chunk", "-1"]) == 2
+    assert "--point-chunk must be >= 0" in capsys.readouterr().err
+
+
 def test_detect_tool_errors_are_clear(checkpoint, tmp_path, capsys):
     odd = tmp_path / "odd.npy"
     np.save(odd, np.zeros((4, 5), np.float32))

@@ -72,6 +72,13 @@ def main(argv=None) -> int:
     parser.add_argument("--points", type=int, nargs="+", default=[1_000_000, 10_000_000])
     parser.add_argument("--layout", choices=["in_range", "wide"], nargs="+", default=["in_range", "wide"])
     parser.add_argument("--checkpoint", help="default: a tiny model trained here for two steps")
+    parser.add_argument(
+        "--point-chunk",
+        type=int,
+        nargs="+",
+        default=[0, 1 << 20],
+        help="tools/detect.py --point-chunk values to measure (0: the whole cloud at once; default 0 and 1048576)",
+    )
     args = parser.parse_args(argv)
 
     import torch  # after the argument parsing: --help stays fast
@@ -83,28 +90,34 @@ def main(argv=None) -> int:
         checkpoint = Path(args.checkpoint) if args.checkpoint else tiny_checkpoint(tmp / "run")
         grid = load_checkpoint(checkpoint)["config"]["model"]["grid"]
         print(f"checkpoint {checkpoint}: grid x {grid['x_range']}, y {grid['y_range']}; torch {torch.__version__}")
-        print(f"{'points':>12} {'layout':>9} {'peak RSS GiB':>13} {'bytes/point':>12} {'seconds':>8}")
+        print(f"{'points':>12} {'layout':>9} {'chunk':>9} {'peak RSS GiB':>13} {'bytes/point':>12} {'seconds':>8}")
         for layout in args.layout:
             for n in args.points:
                 cloud_path = tmp / "cloud.npy"
                 np.save(cloud_path, make_cloud(n, layout, grid["x_range"], grid["y_range"]))
-                rss, seconds, code = peak_rss_of(
-                    [
-                        sys.executable,
-                        str(TOOLS / "detect.py"),
-                        str(checkpoint),
-                        str(cloud_path),
-                        "--device",
-                        "cpu",
-                        "--out",
-                        str(tmp / "out"),
-                        "--score-threshold",
-                        "0.5",
-                    ]
-                )
+                for chunk in args.point_chunk:
+                    rss, seconds, code = peak_rss_of(
+                        [
+                            sys.executable,
+                            str(TOOLS / "detect.py"),
+                            str(checkpoint),
+                            str(cloud_path),
+                            "--device",
+                            "cpu",
+                            "--out",
+                            str(tmp / "out"),
+                            "--score-threshold",
+                            "0.5",
+                            "--point-chunk",
+                            str(chunk),
+                        ]
+                    )
+                    status = "" if code == 0 else f"  (exit status {code})"
+                    print(
+                        f"{n:>12,} {layout:>9} {chunk:>9} {rss:>13.2f} {rss * 2**30 / n:>12.0f} {seconds:>8.1f}{status}",
+                        flush=True,
+                    )
                 cloud_path.unlink()
-                status = "" if code == 0 else f"  (exit status {code})"
-                print(f"{n:>12,} {layout:>9} {rss:>13.2f} {rss * 2**30 / n:>12.0f} {seconds:>8.1f}{status}", flush=True)
     return 0
 
 

@@ -39,7 +39,7 @@ from pillar_od.checkpoint import CheckpointError
 from pillar_od.data.custom import read_point_cloud
 from pillar_od.data.custom.point_files import POINT_SUFFIXES
 from pillar_od.data.frame import TYPE_NAMES
-from pillar_od.inference import Detector
+from pillar_od.inference import POINT_CHUNK, Detector
 from pillar_od.task import Detections
 from pillar_od.visualize import render_bev
 
@@ -59,6 +59,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--drop-nan-points", action="store_true", help="drop NaN / infinite rows instead of failing")
     parser.add_argument(
         "--key", default="points", help="array name in a .npz file (default: points, or its only array)"
+    )
+    parser.add_argument(
+        "--point-chunk",
+        type=int,
+        default=POINT_CHUNK,
+        help=f"run the network's point-wise stages on at most this many points at a time (bounds memory on "
+        f"large clouds, same boxes; default {POINT_CHUNK:,}; 0: all at once)",
     )
     parser.add_argument(
         "--score-threshold", type=float, default=0.3, help="boxes drawn and written above this score (default 0.3)"
@@ -120,7 +127,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         device = check_device(args.device)
-        detector = Detector.from_checkpoint(args.checkpoint, device=device)
+        if args.point_chunk < 0:
+            raise ValueError(f"--point-chunk must be >= 0 (0: no chunks), got {args.point_chunk}")
+        detector = Detector.from_checkpoint(args.checkpoint, device=device, point_chunk=args.point_chunk or None)
         points, origin_height = read_cloud(Path(args.points), detector, args)
     except (CheckpointError, ValueError) as exc:  # DataError is a ValueError
         print(f"error: {exc}", file=sys.stderr)

@@ -100,6 +100,11 @@ class PointDecoration:
     gives each point's frame in a batch of ``batch_size``; ``projections`` maps view names
     to the projections the model already made (any decorating view missing from it is
     projected here).
+
+    A cloud too large to decorate at once is decorated in chunks of points: the pillar
+    statistics need every point of a pillar, so :meth:`pillar_tables` first computes them
+    per pillar over the whole cloud, and each chunk's call then reads them from those
+    tables (``tables=``) instead of running the op; the features are the same, bit for bit.
     """
 
     def __init__(self, config: ModelConfig):
@@ -128,7 +133,10 @@ class PointDecoration:
         point_batch: torch.Tensor,
         batch_size: int,
         projections: Mapping[str, Projection] | None = None,
+        tables: Mapping[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
+        """``tables``: the :meth:`pillar_tables` of the whole cloud these points are a chunk
+        of; None computes the statistics over ``points`` themselves."""
         points = points.float()
         xyz = points[:, :3]
         projections = projections or {}
@@ -137,26 +145,61 @@ class PointDecoration:
             projection = projections.get(view.name)
             if projection is None:
                 projection = view.project(xyz)
+            table = None if tables is None else tables.get(view.name)
             if self.config.layout == "release":
-                features += self._release_features(view, xyz, point_batch, batch_size, projection)
+                features += self._release_features(view, xyz, point_batch, batch_size, projection, table)
             else:
-                features += self._compact_features(view, xyz, point_batch, batch_size, projection)
+                features += self._compact_features(view, xyz, point_batch, batch_size, projection, table)
         return torch.cat(features, dim=1)
 
-    def _statistics(self, coords, view, point_batch, batch_size, projection, log_count):
-        pillar = projection.pillar_index(point_batch, view.grid)
-        # The indices come from the projection, in range by construction: no host read.
-        return pillar_ext.pillar_statistics(
-            coords, pillar, batch_size * view.grid.num_cells, log_count=log_count, check_index=False
-        )
+    @torch.no_grad()
+    def pillar_tables(
+        self, points: torch.Tensor, point_batch: torch.Tensor, batch_size: int
+    ) -> dict[str, torch.Tensor]:
+        """Per decorating view, ``[B * H * W + 1, 13]`` float32: the statistics of each pillar
+        of the whole cloud ``points [N, 3 + F]`` in :func:`pillar_ext.pillar_statistics`'
+        columns (count not logged), the last row zeros (points outside the view). Only the
+        pillar columns (count, covariance, mean) are meaningful: the offset is per point.
 
-    def _compact_features(self, view, xyz, point_batch, batch_size, projection) -> list[torch.Tensor]:
+        The op's per-point rows are written to their pillars' rows (every point of a pillar
+        carries the same pillar columns), so the tables hold exactly what the op computed;
+        its ``[N, 13]`` output lives for one view at a time."""
+        xyz = points.float()[:, :3]
+        tables = {}
+        for view in self.views:
+            projection = view.project(xyz)
+            coords = xyz if self.config.layout == "compact" else self._release_frame(view, xyz)
+            if self.config.layout == "compact" and not self._compact_columns:
+                continue  # centre offsets only: no statistics to look up
+            stats = self._statistics(coords, view, point_batch, batch_size, projection, log_count=False)
+            num_pillars = batch_size * view.grid.num_cells
+            row = _table_rows(projection.pillar_index(point_batch, view.grid), num_pillars)
+            tables[view.name] = stats.new_zeros((num_pillars + 1, stats.shape[1])).index_copy_(0, row, stats)
+            del stats
+        return tables
+
+    def _statistics(self, coords, view, point_batch, batch_size, projection, log_count, table=None):
+        pillar = projection.pillar_index(point_batch, view.grid)
+        num_pillars = batch_size * view.grid.num_cells
+        if table is not None:
+            # A chunk of a larger cloud: the pillar's columns from the whole cloud's table,
+            # the offset p - mu (and the zero row outside the view) as the op computes them.
+            stats = table.index_select(0, _table_rows(pillar, num_pillars))
+            if log_count:
+                stats[:, stats_columns.COUNT] = torch.log1p(stats[:, stats_columns.COUNT])
+            valid = projection.valid[:, None].to(coords.dtype)
+            stats[:, stats_columns.OFFSET] = (coords - stats[:, stats_columns.MEAN]) * valid
+            return stats
+        # The indices come from the projection, in range by construction: no host read.
+        return pillar_ext.pillar_statistics(coords, pillar, num_pillars, log_count=log_count, check_index=False)
+
+    def _compact_features(self, view, xyz, point_batch, batch_size, projection, table=None) -> list[torch.Tensor]:
         out = []
         if self.config.center_offsets:
             out.append(view.center_offsets(xyz, projection.coords) * projection.valid[:, None])
         columns = self._compact_columns
         if columns:
-            stats = self._statistics(xyz, view, point_batch, batch_size, projection, log_count=False)
+            stats = self._statistics(xyz, view, point_batch, batch_size, projection, log_count=False, table=table)
             # log(1 + count) through torch, not the kernel's libm: the same function on every
             # device and bitwise the features of the torch chain the op replaced.
             count = stats_columns.COUNT.start
@@ -170,25 +213,36 @@ class PointDecoration:
             )
         return out
 
-    def _release_features(self, view, xyz, point_batch, batch_size, projection) -> list[torch.Tensor]:
+    def _release_frame(self, view, xyz) -> torch.Tensor:
+        """``[N, 3]`` the view's own frame coordinates q whose statistics the release keeps:
+        x, y, z for BEV, (azimuth [rad], z, range [m]) for the cylindrical view."""
+        if isinstance(view, BevView):
+            return xyz
+        if isinstance(view, CylindricalView):
+            rho = torch.linalg.vector_norm(xyz[:, :2], dim=1, keepdim=True)
+            return torch.cat([view.view_coordinates(xyz), rho], dim=1)
+        raise ValueError(f"decoration layout 'release' has no frame for view {view.name!r}")
+
+    def _release_features(self, view, xyz, point_batch, batch_size, projection, table=None) -> list[torch.Tensor]:
         valid = projection.valid[:, None]
         grid = view.grid
         cell = xyz.new_tensor(grid.cell)
         # Gridded axes: q - centre = (coords - (floor(coords) + 0.5)) * cell size.
         grid_offset = (projection.coords - view.cell_center_coords(projection.coords)) * cell
+        frame = self._release_frame(view, xyz)
         out = []
         if isinstance(view, BevView):
-            frame = xyz
             third = xyz[:, 2:3] - self._bev_z_middle
-        elif isinstance(view, CylindricalView):
-            azimuth_z = view.view_coordinates(xyz)
-            rho = torch.linalg.vector_norm(xyz[:, :2], dim=1, keepdim=True)
-            frame = torch.cat([azimuth_z, rho], dim=1)
-            third = rho - self._cyv_range_middle
-            out.append(frame)
         else:
-            raise ValueError(f"decoration layout 'release' has no frame for view {view.name!r}")
+            third = frame[:, 2:3] - self._cyv_range_middle
+            out.append(frame)
         out.append(torch.cat([grid_offset, third], dim=1) * valid)
-        stats = self._statistics(frame, view, point_batch, batch_size, projection, log_count=False)
+        stats = self._statistics(frame, view, point_batch, batch_size, projection, log_count=False, table=table)
         out.append(self._select(stats, _RELEASE_COLUMNS, "release"))
         return out
+
+
+def _table_rows(pillar: torch.Tensor, num_pillars: int) -> torch.Tensor:
+    """``[N]`` int64 row of each point in a pillar table: its pillar, the last row
+    (``num_pillars``, zeros) for a point outside the view."""
+    return torch.where(pillar >= 0, pillar, num_pillars)

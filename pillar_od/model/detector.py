@@ -23,7 +23,7 @@ from ..task.base import HeadInputs
 from .backbone import PillarBackbone
 from .decoration import PointDecoration
 from .layers import PointMLP, init_he_uniform, set_batch_norm
-from .pointnet import gather_from_canvas, scatter_to_canvas
+from .pointnet import CanvasMax, gather_from_canvas, scatter_to_canvas
 from .view_net import ViewNet
 from .views import BevView, build_views
 
@@ -77,7 +77,14 @@ class PillarOD(nn.Module):
             in_z |= (z >= z0) & (z < z1)
         return keep & in_z
 
-    def forward(self, points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, timer=NULL_TIMER):
+    def forward(
+        self,
+        points: torch.Tensor,
+        point_batch: torch.Tensor,
+        batch_size: int,
+        timer=NULL_TIMER,
+        point_chunk: int | None = None,
+    ):
         """Runs the detector on a batch; returns the head's output (for the pillar head a
         :class:`pillar_od.task.pillar.PillarOutput`), which :mod:`pillar_od.task` turns into
         a loss or detections.
@@ -87,6 +94,11 @@ class PillarOD(nn.Module):
             point_batch: ``[N]`` int64 frame of each point in ``[0, batch_size)``.
             batch_size: number of frames B.
             timer: a :class:`pillar_od.profiling.StageTimer` for per-stage timing.
+            point_chunk: when the kept points outnumber it, run the point-wise stages
+                (decoration, point MLPs, gathers) on at most this many points at a time, so
+                that memory grows with the canvases rather than with the points; the output
+                is the same up to float rounding in the MLPs (see :meth:`_forward_chunked`).
+                Evaluation mode without gradients only; None runs all points at once.
         """
         f = self.config.point_features
         if points.dim() != 2 or points.shape[1] != 3 + f:
@@ -104,6 +116,11 @@ class PillarOD(nn.Module):
             raise ValueError(
                 f"point_batch values must be in [0, batch_size={batch_size}), got [{int(point_batch.min())}, {int(point_batch.max())}]"
             )
+        if point_chunk is not None:
+            if isinstance(point_chunk, bool) or not isinstance(point_chunk, int) or point_chunk < 1:
+                raise ValueError(f"point_chunk must be a positive int or None, got {point_chunk!r}")
+            if points.shape[0] > point_chunk:
+                return self._forward_chunked(points, point_batch, batch_size, timer, point_chunk)
         cl = self.channels_last
 
         with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
@@ -146,3 +163,88 @@ class PillarOD(nn.Module):
             features = self.backbone(canvas)
         with timer.section("heads"):
             return self.heads(features, HeadInputs(self.output_grid, xyz, point_batch, batch_size))
+
+    def _forward_chunked(self, points, point_batch, batch_size, timer, chunk: int):
+        """:meth:`forward` with the point-wise stages in chunks of ``chunk`` points.
+
+        In evaluation mode every point-wise stage is a function of its point alone (batch
+        norm uses its running statistics), and the two point -> pillar steps need every
+        point of a pillar only through a maximum and the decoration's statistics. So:
+
+        1. the decoration's pillar statistics over the whole cloud, as per-pillar tables
+           (:meth:`PointDecoration.pillar_tables`);
+        2. per chunk: decorate, PointNet, view embeddings, max-merged into each view's
+           canvas (:class:`CanvasMax`); then the view CNNs on the full canvases;
+        3. per chunk again (the PointNet is recomputed rather than kept for every point):
+           gather the view features, point-wise branch, fusion, max-merged into the BEV
+           canvas; then the backbone and the head on the full canvas.
+
+        Decoration, scatters and gathers are exact; the MLPs may round differently for a
+        different number of rows (the matrix kernels block by size), ~1e-7 relative.
+        """
+        if self.training:
+            raise ValueError(
+                "point_chunk: the chunked forward needs evaluation mode (model.eval()); in "
+                "training mode batch norm pools over all points at once"
+            )
+        if torch.is_grad_enabled():
+            raise ValueError(
+                "point_chunk: the chunked forward computes no gradients; call it under "
+                "torch.no_grad() or torch.inference_mode()"
+            )
+        cl = self.channels_last
+        device = points.device.type
+        with timer.section("decoration"), torch.autocast(device, enabled=False):
+            points = points.float()
+            keep = self.in_range(points)
+            if not bool(keep.all()):  # a prepared cloud (Detector) is cropped already: no copy
+                points, point_batch = points[keep], point_batch[keep]
+            tables = self.decoration.pillar_tables(points, point_batch, batch_size)
+        n = points.shape[0]
+
+        def point_features(start: int):
+            """One chunk's frames, view projections, BEV projection, decoration and PointNet output."""
+            with timer.section("decoration"), torch.autocast(device, enabled=False):
+                rows, rows_batch = points[start : start + chunk], point_batch[start : start + chunk]
+                xyz = rows[:, :3]
+                projections = [view.project(xyz) for view in self.views]
+                bev = self.bev.project(xyz)
+                named = {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
+                decorated = self.decoration(rows, rows_batch, batch_size, named, tables=tables)
+            with timer.section("point_mlps"):
+                return rows_batch, projections, bev, decorated, self.pointnet(decorated)
+
+        view_canvases = [CanvasMax(batch_size, view.grid, cl) for view in self.views]
+        for start in range(0, n, chunk):
+            rows_batch, projections, _, _, x = point_features(start)
+            for view, projection, canvas in zip(self.views, projections, view_canvases):
+                with timer.section("point_mlps"):
+                    embedding = self.view_embeddings[view.name](x)
+                with timer.section("scatter"):
+                    canvas.add(embedding, projection.pillar_index(rows_batch, view.grid))
+        view_features = []
+        for view, canvas in zip(self.views, view_canvases):
+            with timer.section("view_cnns"):
+                view_features.append(self.view_nets[view.name](canvas.canvas()))
+        del view_canvases
+
+        bev_canvas = CanvasMax(batch_size, self.bev.grid, cl)
+        for start in range(0, n, chunk):
+            rows_batch, projections, bev, decorated, x = point_features(start)
+            with timer.section("gather"):
+                gathered = [
+                    gather_from_canvas(
+                        features, projection.gather_coords, rows_batch, projection.valid, self.config.interpolation
+                    )
+                    for projection, features in zip(projections, view_features)
+                ]
+            with timer.section("point_mlps"):
+                pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
+                fused = self.fusion(torch.cat(gathered + [pointwise], dim=1))
+            with timer.section("scatter"):
+                bev_canvas.add(fused, bev.pillar_index(rows_batch, self.bev.grid))
+        del view_features
+        with timer.section("backbone"):
+            features = self.backbone(bev_canvas.canvas())
+        with timer.section("heads"):
+            return self.heads(features, HeadInputs(self.output_grid, points[:, :3], point_batch, batch_size))

@@ -16,7 +16,7 @@ import pillar_ext
 from .layers import PointMLP
 from .views import Grid
 
-__all__ = ["PointMLP", "gather_from_canvas", "scatter_to_canvas"]
+__all__ = ["CanvasMax", "PointMLP", "gather_from_canvas", "scatter_to_canvas"]
 
 
 def scatter_to_canvas(
@@ -35,6 +35,41 @@ def scatter_to_canvas(
     pooled, _ = pillar_ext.scatter_max(features, pillar, batch_size * h * w, check_index=False)
     canvas = pooled.view(batch_size, h, w, features.shape[1]).permute(0, 3, 1, 2)
     return canvas if channels_last else canvas.contiguous()
+
+
+class CanvasMax:
+    """:func:`scatter_to_canvas` over points that come in chunks: ``add`` each chunk's
+    ``features [n, C]`` and ``pillar [n]``, then ``canvas()`` is the canvas one call over all
+    of them gives (a maximum does not depend on the order; 0 in pillars no chunk reached).
+    Holds one ``[B * H * W, C]`` buffer and a mask of the reached pillars; no gradients."""
+
+    def __init__(self, batch_size: int, grid: Grid, channels_last: bool = True):
+        self.batch_size, self.grid, self.channels_last = batch_size, grid, channels_last
+        self._peak: torch.Tensor | None = None
+        self._reached: torch.Tensor | None = None
+
+    @torch.no_grad()
+    def add(self, features: torch.Tensor, pillar: torch.Tensor) -> None:
+        h, w = self.grid.shape
+        pooled, argmax = pillar_ext.scatter_max(features, pillar, self.batch_size * h * w, check_index=False)
+        reached = argmax[:, 0] >= 0 if argmax.shape[1] else argmax.new_zeros(argmax.shape[0], dtype=torch.bool)
+        # Empty pillars of this chunk must not win over a reached pillar's (possibly
+        # negative) maximum from another chunk.
+        pooled.masked_fill_(~reached[:, None], float("-inf"))
+        if self._peak is None or self._reached is None:
+            self._peak, self._reached = pooled, reached
+        else:
+            torch.maximum(self._peak, pooled, out=self._peak)
+            self._reached |= reached
+
+    def canvas(self) -> torch.Tensor:
+        """``[B, C, H, W]``, as :func:`scatter_to_canvas` returns it."""
+        if self._peak is None or self._reached is None:
+            raise RuntimeError("CanvasMax.canvas() before any add()")
+        h, w = self.grid.shape
+        pooled = self._peak.masked_fill_(~self._reached[:, None], 0.0)
+        canvas = pooled.view(self.batch_size, h, w, pooled.shape[1]).permute(0, 3, 1, 2)
+        return canvas if self.channels_last else canvas.contiguous()
 
 
 def gather_from_canvas(
