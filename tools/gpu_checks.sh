@@ -60,6 +60,10 @@ if want ablate_bg; then
 fi
 if want tests; then
   step "CUDA tests"
+  # The geometry tests' oracle needs shapely, which the lent machines lack (and they reach
+  # no registry): carry its wheel, e.g. `pip download shapely --python-version 3.12
+  # --only-binary=:all: --platform manylinux2014_x86_64 --no-deps -d .whl`.
+  python3 -c "import shapely" 2>/dev/null || echo "WARNING: no shapely here: the geometry op tests will not collect; carry its wheel in .whl/"
   timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda tests 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
