@@ -337,8 +337,11 @@ def geometry_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
     return cases
 
 
-def run(device: torch.device, scale: float, sets: int, warmup: int, reps: int) -> tuple[list[Row], float | None]:
-    bandwidth = copy_bandwidth_gbps(device)
+def run(
+    device: torch.device, scale: float, sets: int, warmup: int, reps: int, bandwidth: float | None, on_row=None
+) -> list[Row]:
+    """Times every case; ``on_row(row)`` is called as each is measured (a step stopped by a
+    time limit still leaves the rows it finished)."""
     rows = []
     for case in feature_cases(device, scale, sets) + geometry_cases(device, scale, sets):
         ours = median_ms(case.ours, device, sets, warmup, reps)
@@ -346,17 +349,20 @@ def run(device: torch.device, scale: float, sets: int, warmup: int, reps: int) -
         gbps = case.bytes_moved / (ours * 1e-3) / 1e9 if case.bytes_moved else None
         floor = case.bytes_moved / (bandwidth * 1e9) * 1e3 if (bandwidth and case.bytes_moved) else None
         rows.append(Row(case.op, case.size, ours, peer, case.peer_name, peer / ours if peer else None, gbps, floor))
-    return rows, bandwidth
+        if on_row is not None:
+            on_row(rows[-1])
+    return rows
 
 
-def print_table(rows: list[Row], bandwidth: float | None, device: torch.device) -> None:
-    head = f"{'op':<28} {'size':<30} {'ours ms':>9} {'peer ms':>9} {'x':>6} {'GB/s':>7} {'floor ms':>9}  peer"
-    print_bench_header(device, bandwidth, head)
-    for r in rows:
-        print(
-            f"{r.op:<28} {r.size:<30} {r.ours_ms:>9.3f} {fmt(r.peer_ms, '9.3f'):>9} "
-            f"{fmt(r.speedup, '6.2f'):>6} {fmt(r.gbps, '7.0f'):>7} {fmt(r.floor_ms, '9.3f'):>9}  {r.peer_name}"
-        )
+HEAD = f"{'op':<28} {'size':<30} {'ours ms':>9} {'peer ms':>9} {'x':>6} {'GB/s':>7} {'floor ms':>9}  peer"
+
+
+def print_row(r: Row) -> None:
+    print(
+        f"{r.op:<28} {r.size:<30} {r.ours_ms:>9.3f} {fmt(r.peer_ms, '9.3f'):>9} "
+        f"{fmt(r.speedup, '6.2f'):>6} {fmt(r.gbps, '7.0f'):>7} {fmt(r.floor_ms, '9.3f'):>9}  {r.peer_name}",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -373,8 +379,9 @@ def main() -> None:
     device = torch.device(args.device)
     scale = args.scale if args.scale is not None else (1.0 if device.type == "cuda" else 0.1)
     reps = args.reps if args.reps is not None else (50 if device.type == "cuda" else 10)
-    rows, bandwidth = run(device, scale, args.sets, args.warmup, reps)
-    print_table(rows, bandwidth, device)
+    bandwidth = copy_bandwidth_gbps(device)
+    print_bench_header(device, bandwidth, HEAD)
+    rows = run(device, scale, args.sets, args.warmup, reps, bandwidth, on_row=print_row)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(

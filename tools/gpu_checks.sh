@@ -69,7 +69,9 @@ if want tests; then
 fi
 if want bench_ops; then
   step "op benchmarks"
-  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
+  # Each row prints as it is measured. The torch peers (the greedy NMS loop) are slow: 50
+  # repetitions of every case did not finish in 50 s; the default here is what the H100 table used.
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_ops.py --device cuda ${BENCH_OPS_ARGS:---reps 20 --warmup 3} --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_decoration; then
