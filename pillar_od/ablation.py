@@ -20,22 +20,38 @@ Each (row, seed) is one run directory ``<out>/<row slug>/seed<k>`` trained by
 small next to an H100). A run with ``metrics.json`` is finished and skipped; one with a
 ``last.pt`` but no metrics is resumed (``--resume``), so a table is built up over several
 short jobs (preemptible GPUs) by repeating one command.
+
+Two things keep a table's device time down:
+
+- **One frame cache.** Every run of a synthetic preset reads its frames from one disk cache
+  (``<out>/frames``, :func:`frame_cache_overrides`), filled once by :func:`prepare_frames`
+  with every CPU core before the runs start, instead of each run's loader workers
+  generating every frame again every epoch beside the other runs.
+- **No run twice.** A run's identity is its resolved configuration and seed
+  (:meth:`Run.key`). A row that equals a row of another table (table 6's "Bilinear" is
+  table 3's "Pillar-based", table 1's "Ours" and table 5's "BEV + CYV") takes over that
+  run's finished metrics (``same_as.txt`` says from where) instead of training again.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import multiprocessing
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+from .config import config_to_dict, load_config
 from .configtools import ConfigError, named_yaml, read_yaml
 
 ABLATION_DIR = Path(__file__).resolve().parents[1] / "configs" / "ablations"
@@ -123,6 +139,15 @@ class Run:
     def started(self) -> bool:
         return (self.directory / "last.pt").is_file()
 
+    def key(self, preset: str, shared: tuple[str, ...] = ()) -> str:
+        """A digest of the run's resolved configuration (``preset`` + the row's overrides +
+        ``shared``, the overrides every run of the invocation gets that change what is
+        trained) and seed: two runs with the same key train the same thing."""
+        config = config_to_dict(load_config(preset, [*self.row.overrides, *shared, f"train.seed={self.seed}"]))
+        config.pop("name", None)
+        text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
     def command(self, preset: str, extra: tuple[str, ...] = (), device: str = "auto") -> list[str]:
         """The ``tools/train.py`` command line of this run (resuming when it has started)."""
         settings = [*self.row.overrides, f"train.seed={self.seed}", *extra]
@@ -143,6 +168,78 @@ def plan(table: Table, seeds: int, out_dir: Path) -> list[Run]:
     return [Run(row, seed, root / row.slug / f"seed{seed}") for row in table.rows for seed in range(seeds)]
 
 
+def frame_cache_overrides(preset: str, out_dir: Path) -> tuple[str, ...]:
+    """``data.synthetic.cache_dir=<out_dir>/frames`` when ``preset`` trains on synthetic
+    frames and names no cache of its own; nothing otherwise. Frames are keyed by their
+    generator settings inside the cache, so rows that change the data never share frames."""
+    data = load_config(preset).data
+    if data.dataset != "synthetic" or data.synthetic.cache_dir:
+        return ()
+    return (f"data.synthetic.cache_dir={Path(out_dir).resolve() / 'frames'}",)
+
+
+def _cache_frames(job: tuple) -> int:
+    """Generates and caches frames ``indices`` of ``split`` (one worker's share)."""
+    from .data.synthetic.cache import FrameCache
+    from .data.synthetic.generate import generate_frame
+
+    config, split, indices = job
+    cache = FrameCache(config.cache_dir, config.cache_key())
+    for index in indices:
+        if not cache.path(split, index).is_file():
+            cache.save(split, index, generate_frame(config, split, index))
+    return len(indices)
+
+
+def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], workers: int | None = None) -> int:
+    """Fills the frame cache of every distinct synthetic dataset the unfinished ``runs`` train
+    and evaluate on, ``workers`` processes at once (default: every CPU core), so that the
+    runs read frames instead of generating them. Returns how many frames were missing."""
+    configs = {}
+    for run in runs:
+        if run.finished:
+            continue
+        data = load_config(preset, [*run.row.overrides, *shared]).data
+        if data.dataset == "synthetic" and data.synthetic.cache_dir:
+            configs[data.synthetic.cache_key()] = data.synthetic
+    jobs = []
+    workers = workers or os.cpu_count() or 1
+    for config in configs.values():
+        from .data.synthetic.cache import FrameCache
+
+        cache = FrameCache(config.cache_dir, config.cache_key())
+        for split in ("train", "val"):
+            missing = [i for i in range(config.num_frames(split)) if not cache.path(split, i).is_file()]
+            jobs += [(config, split, missing[k::workers]) for k in range(workers) if missing[k::workers]]
+    if not jobs:
+        return 0
+    started = time.monotonic()
+    # fork: the children inherit the imported modules (spawn would import torch again in each).
+    methods = multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("fork" if "fork" in methods else None)
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+        count = sum(pool.map(_cache_frames, jobs))
+    print(f"cached {count} synthetic frames in {time.monotonic() - started:.0f} s", flush=True)
+    return count
+
+
+def _finished_by_key(root: Path) -> dict[str, Path]:
+    """``{key: run directory}`` of every finished run under ``root`` (all tables)."""
+    found = {}
+    for key_file in sorted(Path(root).glob("*/*/seed*/key.txt")):
+        if (key_file.parent / "metrics.json").is_file():
+            found.setdefault(key_file.read_text().strip(), key_file.parent)
+    return found
+
+
+def _adopt(run: Run, source: Path, key: str) -> None:
+    """Gives ``run`` the metrics of the finished run ``source`` of the same configuration."""
+    run.directory.mkdir(parents=True, exist_ok=True)
+    (run.directory / "key.txt").write_text(key + "\n")
+    (run.directory / "same_as.txt").write_text(f"{source}\n")
+    shutil.copyfile(source / "metrics.json", run.directory / "metrics.json")
+
+
 def execute(
     runs: list[Run],
     preset: str,
@@ -151,10 +248,24 @@ def execute(
     device: str = "auto",
     threads_per_run: int | None = None,
     poll_s: float = 2.0,
+    shared: tuple[str, ...] = (),
+    root: Path | None = None,
 ) -> dict[Path, int]:
     """Runs the unfinished ``runs``, ``parallel`` at a time, each logging to
     ``<run>/train.log``. Returns each started run's exit code (0: finished or stopped with a
-    checkpoint; a run stopped by its time budget is resumed by the next call)."""
+    checkpoint; a run stopped by its time budget is resumed by the next call).
+
+    ``shared`` are overrides every fresh run gets that change what it trains (the frame
+    cache); ``extra`` are per-invocation ones that do not (the time budget). A run whose
+    :meth:`Run.key` matches a finished run under ``root`` (every table's runs) adopts its
+    metrics; two pending runs of one key train once."""
+    keys = {r.directory: r.key(preset, shared) for r in runs}
+    finished = _finished_by_key(root) if root is not None else {}
+    for run in runs:
+        if run.finished and not (run.directory / "key.txt").is_file():
+            (run.directory / "key.txt").write_text(keys[run.directory] + "\n")
+        if run.finished:
+            finished.setdefault(keys[run.directory], run.directory)
     pending = [r for r in runs if not r.finished]
     active: list[tuple[Run, subprocess.Popen, TextIO]] = []
     codes: dict[Path, int] = {}
@@ -163,11 +274,22 @@ def execute(
         env["OMP_NUM_THREADS"] = str(threads_per_run)
     while pending or active:
         while pending and len(active) < parallel:
-            run = pending.pop(0)
+            training = {keys[r.directory] for r, _, _ in active}
+            ready = [r for r in pending if keys[r.directory] not in training]
+            if not ready:
+                break  # the rest wait for a run of their own configuration to finish
+            run = ready[0]
+            pending.remove(run)
+            key = keys[run.directory]
+            if key in finished:
+                _adopt(run, finished[key], key)
+                print(f"same as {finished[key]}: {run.row.name} seed {run.seed}", flush=True)
+                continue
             run.directory.mkdir(parents=True, exist_ok=True)
+            (run.directory / "key.txt").write_text(key + "\n")
             # Stays open while the run's subprocess writes to it; closed when the run ends below.
             log: TextIO = open(run.directory / "train.log", "a")  # noqa: SIM115
-            command = run.command(preset, extra, device)
+            command = run.command(preset, shared + extra, device)
             log.write("$ " + " ".join(command) + "\n")
             log.flush()
             active.append((run, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log))
@@ -181,6 +303,8 @@ def execute(
                 continue
             log.close()
             codes[run.directory] = code
+            if run.finished:
+                finished.setdefault(keys[run.directory], run.directory)
             state = "finished" if run.finished else f"stopped (exit {code})"
             print(f"{state}: {run.row.name} seed {run.seed}", flush=True)
         active = still

@@ -110,3 +110,72 @@ def test_a_tiny_table_trains_evaluates_and_renders(tmp_path):
     # Everything finished: a second call trains nothing and renders the same table.
     assert ablate.main(argv) == 0
     assert Path(tmp_path / "out" / "mini" / "table.md").read_text() == text
+
+
+class FakeTraining:
+    """Stands in for ``subprocess.Popen`` of a training run: writes the run's metrics at
+    once and counts how many runs were started."""
+
+    started: list[str] = []
+
+    def __init__(self, command, stdout=None, stderr=None, env=None):
+        directory = Path(command[command.index("--out") + 1])
+        FakeTraining.started.append(str(directory))
+        (directory / "metrics.json").write_text(json.dumps(fake_metrics(0.5, 0.25)))
+
+    def poll(self):
+        return 0
+
+
+def test_runs_of_one_configuration_train_once_and_other_tables_adopt_them(tmp_path, monkeypatch):
+    import pillar_od.ablation as ablation
+
+    monkeypatch.setattr(ablation.subprocess, "Popen", FakeTraining)
+    FakeTraining.started = []
+    # "Bilinear" is the preset's default: rows a and b of table t are one configuration.
+    t = Table(
+        "t", "c", "VEHICLE", "synthetic_tiny", "synthetic_tiny", (Row("A"), Row("B", ("model.interpolation=bilinear",)))
+    )
+    u = Table(
+        "u",
+        "c",
+        "VEHICLE",
+        "synthetic_tiny",
+        "synthetic_tiny",
+        (Row("C", ("model.interpolation=bilinear",)), Row("D", ("model.interpolation=nearest",))),
+    )
+    runs_t = plan(t, 2, tmp_path)
+    assert runs_t[0].key("synthetic_tiny") == runs_t[2].key("synthetic_tiny") != runs_t[1].key("synthetic_tiny")
+    ablation.execute(runs_t, "synthetic_tiny", parallel=4, poll_s=0, root=tmp_path)
+    assert sorted(FakeTraining.started) == [str(runs_t[0].directory), str(runs_t[1].directory)]
+    assert all(r.finished for r in runs_t)
+    assert (runs_t[2].directory / "same_as.txt").read_text().strip() == str(runs_t[0].directory)
+    FakeTraining.started = []
+    runs_u = plan(u, 2, tmp_path)
+    ablation.execute(runs_u, "synthetic_tiny", parallel=4, poll_s=0, root=tmp_path)
+    assert sorted(FakeTraining.started) == [str(runs_u[2].directory), str(runs_u[3].directory)]  # only D trains
+    assert (runs_u[1].directory / "same_as.txt").read_text().strip() == str(runs_t[1].directory)
+    # A shared override that changes training (another frame cache, a --set) is another key.
+    assert runs_u[0].key("synthetic_tiny", ("train.lr_peak=0.01",)) != runs_u[0].key("synthetic_tiny")
+
+
+def test_the_frame_cache_is_filled_once_and_holds_the_generated_frames(tmp_path):
+    import numpy as np
+
+    from pillar_od.ablation import frame_cache_overrides, prepare_frames
+    from pillar_od.data.synthetic.cache import FrameCache
+    from pillar_od.data.synthetic.generate import generate_frame
+
+    assert frame_cache_overrides("kitti_car", tmp_path) == ()
+    (cache,) = frame_cache_overrides("synthetic_tiny", tmp_path)
+    assert cache == f"data.synthetic.cache_dir={tmp_path.resolve() / 'frames'}"
+    sizes = ("data.synthetic.train_frames=3", "data.synthetic.val_frames=2")
+    table = Table(
+        "t", "c", "VEHICLE", "synthetic_tiny", "synthetic_tiny", (Row("A"), Row("B", ("model.interpolation=nearest",)))
+    )
+    runs = plan(table, 1, tmp_path)
+    assert prepare_frames(runs, "synthetic_tiny", (cache, *sizes), workers=2) == 5  # one dataset for both rows
+    assert prepare_frames(runs, "synthetic_tiny", (cache, *sizes), workers=2) == 0
+    config = load_config("synthetic_tiny", [cache, *sizes]).data.synthetic
+    cached = FrameCache(config.cache_dir, config.cache_key()).load("val", 1)
+    assert np.array_equal(cached.points.numpy(), generate_frame(config, "val", 1).points.numpy())

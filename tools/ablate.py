@@ -10,7 +10,9 @@ several seeds and prints the table in the paper's layout beside the paper's numb
 Runs live in ``<out>/<table>/<row>/seed<k>`` (default ``runs/ablations``, or
 ``runs/ablations_tiny`` with ``--tiny``); finished runs are skipped and stopped ones resumed,
 so repeating the command after an interruption (or on the next short GPU job) continues the
-table. The rendered table is written to ``<out>/<table>/table.md``.
+table. The rendered table is written to ``<out>/<table>/table.md``. Synthetic frames are
+generated once, with every core, into ``<out>/frames`` before the runs start, and a row
+equal to one of another table is not trained twice (see :mod:`pillar_od.ablation`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from pillar_od.ablation import ABLATION_DIR, collect, execute, load_table, plan, render
+from pillar_od.ablation import (
+    ABLATION_DIR,
+    collect,
+    execute,
+    frame_cache_overrides,
+    load_table,
+    plan,
+    prepare_frames,
+    render,
+)
 from pillar_od.configtools import ConfigError
 
 
@@ -40,24 +51,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--threads", type=int, help="CPU threads per run (OMP_NUM_THREADS)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override for every run")
+    parser.add_argument(
+        "--no-frame-cache",
+        action="store_true",
+        help="let each run generate its synthetic frames (default: one cache under --out, filled first)",
+    )
+    parser.add_argument("--frame-workers", type=int, help="processes filling the frame cache (default: all cores)")
     parser.add_argument("--report-only", action="store_true", help="train nothing; render what has finished")
     return parser.parse_args(argv)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.seeds < 1 or args.parallel < 1:
-        raise ConfigError("--seeds and --parallel must be positive")
+    if args.seeds < 1 or args.parallel < 1 or (args.frame_workers is not None and args.frame_workers < 1):
+        raise ConfigError("--seeds, --parallel and --frame-workers must be positive")
     names = sorted(p.stem for p in ABLATION_DIR.glob("table*.yaml")) if args.table == "all" else [args.table]
     out = args.out or Path("runs") / ("ablations_tiny" if args.tiny else "ablations")
-    extra = tuple(args.set) + ((f"train.max_minutes={args.max_minutes}",) if args.max_minutes else ())
+    # The time budget does not change what a run trains (it resumes); --set overrides do.
+    budget = (f"train.max_minutes={args.max_minutes}",) if args.max_minutes else ()
     complete = True
     for name in names:
         table = load_table(name)
         preset = table.tiny_preset if args.tiny else table.preset
         runs = plan(table, args.seeds, out)
         if not args.report_only:
-            execute(runs, preset, args.parallel, extra, args.device, args.threads)
+            shared = (() if args.no_frame_cache else frame_cache_overrides(preset, out)) + tuple(args.set)
+            prepare_frames(runs, preset, shared, args.frame_workers)
+            execute(runs, preset, args.parallel, budget, args.device, args.threads, shared=shared, root=out)
         text = render(table, collect(table, runs), args.seeds)
         (out / table.name).mkdir(parents=True, exist_ok=True)
         (out / table.name / "table.md").write_text(text)
