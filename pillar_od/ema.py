@@ -24,14 +24,22 @@ class ModelEMA:
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
-        """``ema = decay * ema + (1 - decay) * model`` for every floating-point entry."""
+        """``ema = decay * ema + (1 - decay) * model`` for every floating-point entry, as
+        one multi-tensor operation per kind (a few kernels, not one per tensor)."""
         current = model.state_dict()
+        floats, sources, counters, counts = [], [], [], []
         for name, value in self.module.state_dict().items():
             source = current[name].detach()
             if value.dtype.is_floating_point:
-                value.lerp_(source.to(value.dtype), 1.0 - self.decay)
+                floats.append(value)
+                sources.append(source.to(value.dtype))
             else:
-                value.copy_(source)
+                counters.append(value)
+                counts.append(source)
+        if floats:
+            torch._foreach_lerp_(floats, sources, 1.0 - self.decay)
+        if counters:
+            torch._foreach_copy_(counters, counts)
 
     def state_dict(self) -> dict:
         return self.module.state_dict()

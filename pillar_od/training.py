@@ -198,6 +198,33 @@ def prepare_run_dir(cfg: Config, out_dir: str | Path | None, resume: Resume | No
 # ---- the model and its optimisation ----
 
 
+class LossWatch:
+    """Remembers, on the device, the first step whose loss was not finite, so that a step
+    needs no host synchronisation to look at its loss. :meth:`check` raises for it. The loop
+    checks every step on the CPU (where looking costs nothing), and on a GPU at every log
+    line, before every checkpoint and evaluation and at the end: a run that diverges stops
+    within ``train.log_every`` steps and never writes the diverged weights."""
+
+    def __init__(self, device: torch.device):
+        self.every_step = device.type == "cpu"
+        self.first_bad = torch.full((), -1, dtype=torch.int64, device=device)
+        self.first_value = torch.zeros((), dtype=torch.float32, device=device)
+
+    def record(self, loss: torch.Tensor, step: int) -> None:
+        new = ~torch.isfinite(loss.detach()) & (self.first_bad < 0)
+        self.first_bad = torch.where(new, step, self.first_bad)
+        self.first_value = torch.where(new, loss.detach().float(), self.first_value)
+        if self.every_step:
+            self.check()
+
+    def check(self) -> None:
+        step = int(self.first_bad)
+        if step >= 0:
+            raise RuntimeError(
+                f"the loss is {float(self.first_value)} at step {step}; lower train.lr_peak or check the data"
+            )
+
+
 @dataclass
 class TrainingState:
     """Everything a step changes and a checkpoint holds. ``trained`` is ``model`` itself or
@@ -212,6 +239,7 @@ class TrainingState:
     scaler: torch.amp.GradScaler
     budget: TimeBudget
     task: DetectionTask
+    loss_watch: LossWatch
     step: int = 0
 
     @property
@@ -234,7 +262,11 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
     # Module.to takes memory_format (torch's overloads for it omit the keyword).
     model = model.to(device, memory_format=torch.channels_last if tc.channels_last else torch.contiguous_format)  # type: ignore[call-overload]
     ema = ModelEMA(model, tc.ema_decay)
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr_peak, weight_decay=tc.weight_decay)
+    # The fused kernel on a GPU: one launch for every parameter's update instead of a few per
+    # tensor. The CPU keeps torch's default implementation.
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=tc.lr_peak, weight_decay=tc.weight_decay, fused=device.type == "cuda" or None
+    )
     total = configured_steps(cfg, steps_per_epoch)
     warmup = tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch)
     schedule = WarmupCosine(total, min(warmup, total - 1), tc.lr_start, tc.lr_peak, tc.lr_end)
@@ -247,7 +279,16 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
         else model
     )
     return TrainingState(
-        model, trained, ema, optimizer, schedule, schedule.scheduler(optimizer), scaler, budget, build_task(cfg)
+        model,
+        trained,
+        ema,
+        optimizer,
+        schedule,
+        schedule.scheduler(optimizer),
+        scaler,
+        budget,
+        build_task(cfg),
+        LossWatch(device),
     )
 
 
@@ -304,10 +345,7 @@ def train_step(state: TrainingState, batch, cfg: Config, device: torch.device, a
     with autocast(device, amp_dtype):
         output = state.trained(batch.points, batch.point_batch, batch.batch_size)
     loss = compute_loss(state.task, output, batch)
-    if not torch.isfinite(loss.total):
-        raise RuntimeError(
-            f"the loss is {float(loss.total)} at step {state.step}; lower train.lr_peak or check the data"
-        )
+    state.loss_watch.record(loss.total, state.step)
     state.optimizer.zero_grad(set_to_none=True)
     state.scaler.scale(loss.total).backward()
     state.scaler.unscale_(state.optimizer)  # clip the true gradients, not the fp16-scaled ones
@@ -368,6 +406,7 @@ class RunLog:
         if not (step % self.cfg.train.log_every == 0 or step == state.total_steps):
             self.progress.update(1)
             return
+        state.loss_watch.check()  # this line synchronises anyway
         terms = [loss.total.detach(), loss.cls, loss.reg] + ([] if loss.iou is None else [loss.iou])
         values = all_reduce_mean(torch.stack(terms).float()).tolist()
         assert self.window_start is not None, "RunLog.start() comes before step()"
@@ -462,6 +501,7 @@ class Run:
     clock: Clock
 
     def save(self, reason: str) -> None:
+        self.state.loss_watch.check()  # never a checkpoint of diverged weights
         if self.dist.is_main:
             path = save_checkpoint(
                 self.run_dir / "last.pt", checkpoint_content(self.cfg, self.state, self.data.steps_per_epoch)
@@ -470,6 +510,7 @@ class Run:
 
     def evaluate(self, final: bool) -> EvalResult | None:
         """Validation of the EMA weights on the main process; the others wait."""
+        self.state.loss_watch.check()
         result = None
         if self.dist.is_main:
             tc = self.cfg.train

@@ -284,3 +284,28 @@ def test_deferred_interrupts_wait_for_the_loop_and_a_second_ctrl_c_stops_at_once
             os.kill(os.getpid(), signal.SIGINT)  # pressed twice: stop now
     assert signal.getsignal(signal.SIGTERM) is before and signal.getsignal(signal.SIGINT) is before_int
     assert training.TrainResult(Path("."), 1, 2, "interrupted", signal=signal.SIGTERM).exit_code == 143
+
+
+@pytest.mark.parametrize("every_step", [True, False], ids=["cpu_check", "deferred_gpu_check"])
+def test_a_diverged_loss_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monkeypatch, every_step):
+    """The loss turns NaN at step 2 (index from 0). On the CPU the step raises at once; the
+    GPU's deferred check (no host sync per step) raises at the next log line or checkpoint,
+    here with log lines every 3 steps and checkpoints every 2: the last checkpoint is step 2's,
+    written before the diverged step."""
+    real_loss = training.compute_loss
+    real_init = training.LossWatch.__init__
+
+    def diverging(task, output, batch, calls=itertools.count()):
+        loss = real_loss(task, output, batch)
+        return loss if next(calls) != 2 else type(loss)(**{**vars(loss), "total": loss.total * float("nan")})
+
+    def watch_init(self, device):
+        real_init(self, device)
+        self.every_step = every_step
+
+    monkeypatch.setattr(training, "compute_loss", diverging)
+    monkeypatch.setattr(training.LossWatch, "__init__", watch_init)
+    cfg = load_config(None, [*FAST_RUN, "train.steps=8", "train.log_every=3", "train.checkpoint_every=2"])
+    with pytest.raises(RuntimeError, match="the loss is nan at step 2; lower train.lr_peak"):
+        training.train(cfg, tmp_path / "run", device="cpu")
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 2

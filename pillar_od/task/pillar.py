@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -221,17 +221,83 @@ def _cell_of(xy: torch.Tensor, grid: Grid) -> tuple[torch.Tensor, torch.Tensor]:
     return (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long(), inside
 
 
-def _owners(centers3: torch.Tensor, boxes: torch.Tensor, learnable: torch.Tensor, grid: Grid) -> torch.Tensor:
-    """``[H * W]`` int64 index (into ``boxes``) of the box owning each cell, -1 for none: the
-    first box containing the cell centre, else, for a learnable box containing no centre,
-    the cell holding its own centre (when free)."""
-    owner = pillar_ext.points_in_boxes(centers3, boxes, bev_only=True)
-    counts = torch.bincount(owner[owner >= 0], minlength=boxes.shape[0])
-    orphans = torch.nonzero(learnable & (counts == 0)).squeeze(1)
-    if orphans.numel():
-        cell, inside = _cell_of(boxes[orphans, :2], grid)
-        free = inside & (owner[cell] < 0)
-        owner[cell[free]] = orphans[free]
+# Frames of a batch are told apart in one membership test by lifting frame b's cell centres
+# and boxes to z = b * FRAME_LIFT with boxes 1 m high: a box then contains cells of its own
+# frame only. Multiples of 4 are exact in float32 for any batch size used in practice.
+FRAME_LIFT = 4.0
+# The GPU's all-frames-at-once target assignment on the CPU too (tests of that path).
+ALL_FRAMES_AT_ONCE_ON_CPU = False
+
+
+def _lifted(xy: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """``[M, 3]`` points ``(x, y, frame * FRAME_LIFT)`` of ``xy [M, 2]``."""
+    return torch.cat([xy, (frame.to(xy.dtype) * FRAME_LIFT)[:, None]], dim=1)
+
+
+def _lifted_boxes(boxes: torch.Tensor, frame: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+    """``boxes [M, 7]`` moved to their frame's lifted plane, 1 m high; those not in ``keep``
+    get zero length (a box of non-positive size contains nothing)."""
+    lifted = boxes.clone()
+    lifted[:, 2] = frame.to(boxes.dtype) * FRAME_LIFT
+    lifted[:, 5] = 1.0
+    if keep is not None:
+        lifted[:, 3] = torch.where(keep, lifted[:, 3], torch.zeros_like(lifted[:, 3]))
+    return lifted
+
+
+def _owners(
+    cells3: torch.Tensor,
+    boxes: torch.Tensor,
+    box_batch: torch.Tensor,
+    candidate: torch.Tensor,
+    learnable: torch.Tensor,
+    grid: Grid,
+) -> torch.Tensor:
+    """``[B * H * W]`` int64 index (into ``boxes``) of the box owning each cell, -1 for none.
+
+    ``cells3 [B * H * W, 3]`` are the lifted cell centres of every frame. A cell belongs to
+    the lowest-index ``candidate`` box of its frame containing its centre; a ``learnable``
+    box that contains no cell centre takes the cell holding its own centre when no box owns
+    it (the lowest such box when several want one cell). No host synchronisation."""
+    hw = grid.shape[0] * grid.shape[1]
+    owner = pillar_ext.points_in_boxes(cells3, _lifted_boxes(boxes, box_batch, candidate), bev_only=False)
+    counts = torch.zeros(boxes.shape[0] + 1, dtype=torch.int64, device=owner.device)
+    counts.index_add_(0, torch.where(owner >= 0, owner, boxes.shape[0]), torch.ones_like(owner))
+    cell, inside = _cell_of(boxes[:, :2], grid)
+    cell = box_batch * hw + cell
+    orphan = learnable & (counts[:-1] == 0) & inside
+    orphan &= owner.gather(0, torch.where(orphan, cell, 0)) < 0
+    # Scatter each orphan to its cell (a spare slot at the end for the rest); lowest box wins.
+    claim = torch.full((owner.shape[0] + 1,), boxes.shape[0], dtype=torch.int64, device=owner.device)
+    index = torch.arange(boxes.shape[0], device=owner.device)
+    claim.scatter_reduce_(0, torch.where(orphan, cell, owner.shape[0]), index, "amin")
+    claim = claim[:-1]
+    return torch.where(claim < boxes.shape[0], claim, owner)
+
+
+def _batch_owners(
+    cells3: torch.Tensor,
+    boxes: torch.Tensor,
+    box_batch: torch.Tensor,
+    candidate: torch.Tensor,
+    learnable: torch.Tensor,
+    grid: Grid,
+    batch_size: int,
+) -> torch.Tensor:
+    """:func:`_owners` of a batch. On a GPU all frames in one test: there a host
+    synchronisation per frame costs more than testing every box against every frame's cells.
+    On the CPU frame by frame, where selecting a frame's boxes is free and the all-frames
+    test would do ``batch_size`` times the work."""
+    if cells3.device.type != "cpu" or batch_size == 1 or ALL_FRAMES_AT_ONCE_ON_CPU:
+        return _owners(cells3, boxes, box_batch, candidate, learnable, grid)
+    hw = grid.shape[0] * grid.shape[1]
+    owner = torch.full((batch_size * hw,), -1, dtype=torch.int64)
+    for b in range(batch_size):
+        mine = torch.nonzero(box_batch == b).squeeze(1)
+        frame = slice(b * hw, (b + 1) * hw)
+        # Frame 0's cells (z = 0) and the frame's boxes moved to frame 0.
+        local = _owners(cells3[:hw], boxes[mine], box_batch[mine] - b, candidate[mine], learnable[mine], grid)
+        owner[frame] = torch.where(local >= 0, mine[local.clamp(min=0)] if mine.numel() else local, -1)
     return owner
 
 
@@ -245,55 +311,51 @@ def assign_cell_targets(
 ) -> CellTargets:
     """Targets of ``batch``'s ground truth on the output ``grid`` (x, y metres); see the
     module docstring for the rules. ``z_top [B, H * W]``: the head's highest returns, when
-    its z reference is the points'."""
+    its z reference is the points'.
+
+    On a GPU all frames at once (one membership test over the batch's cells, see
+    :data:`FRAME_LIFT`); the only host synchronisation is the count of positive cells."""
     device = batch.boxes.device
     boxes = batch.boxes.float()
     h, w = grid.shape
     hw = h * w
+    b_count = batch.batch_size
     centers = grid.cell_centers(device=device)  # [HW, 2]
-    centers3 = torch.cat([centers, torch.zeros_like(centers[:, :1])], dim=1)
+    frame_of_cell = torch.arange(b_count, device=device).repeat_interleave(hw)
+    cells3 = _lifted(centers.repeat(b_count, 1), frame_of_cell)  # [B * HW, 3]
     box_class = classes.class_index(batch.labels.to(device))
     learnable = (box_class >= 0) & (batch.num_points.to(device) >= min_box_points)
     ignored = (box_class >= 0) & ~learnable
     box_batch = batch.box_batch.to(device)
-    ignore_boxes, ignore_batch = batch.ignore_boxes.to(device).float(), batch.ignore_box_batch.to(device)
 
-    cls = torch.zeros(batch.batch_size, hw, len(classes), device=device)
-    cls_weight = torch.ones(batch.batch_size, hw, device=device)
-    # Per-frame tensors, then their concatenation (one name for both).
-    positive_index: Any = []
-    positive_box: Any = []
-    for b in range(batch.batch_size):
-        in_frame = torch.nonzero((box_batch == b) & (box_class >= 0)).squeeze(1)
-        is_positive = torch.zeros(hw, dtype=torch.bool, device=device)
-        if in_frame.numel():
-            owner = _owners(centers3, boxes[in_frame], learnable[in_frame], grid)
-            owned = owner >= 0
-            box = in_frame[owner.clamp(min=0)]
-            is_positive = owned & learnable[box]
-            cls_weight[b] = torch.where(owned & ignored[box], 0.0, 1.0)
-            cells = torch.nonzero(is_positive).squeeze(1)
-            cls[b, cells, box_class[box[cells]]] = 1.0
-            positive_index.append(b * hw + cells)
-            positive_box.append(box[cells])
-        regions = ignore_boxes[ignore_batch == b]
-        if regions.numel():
-            in_region = pillar_ext.points_in_boxes(centers3, regions, bev_only=True) >= 0
-            cls_weight[b] = torch.where(in_region & ~is_positive, 0.0, cls_weight[b])
+    owner = _batch_owners(cells3, boxes, box_batch, box_class >= 0, learnable, grid, b_count)
+    owned = owner >= 0
+    box = owner.clamp(min=0)
+    is_positive = owned & learnable[box] if boxes.shape[0] else owned
+    cls_weight = (
+        torch.where(owned & ignored[box], 0.0, 1.0) if boxes.shape[0] else torch.ones(b_count * hw, device=device)
+    )
+    if batch.ignore_boxes.shape[0]:
+        regions = batch.ignore_boxes.to(device).float()
+        in_region = (
+            pillar_ext.points_in_boxes(
+                cells3, _lifted_boxes(regions, batch.ignore_box_batch.to(device)), bev_only=False
+            )
+            >= 0
+        )
+        cls_weight = torch.where(in_region & ~is_positive, 0.0, cls_weight)
 
-    if positive_index:
-        positive_index = torch.cat(positive_index)
-        positive_box = torch.cat(positive_box)
-    else:
-        positive_index = torch.zeros(0, dtype=torch.int64, device=device)
-        positive_box = torch.zeros(0, dtype=torch.int64, device=device)
-    owner_boxes = boxes[positive_box]
+    positive_index = torch.nonzero(is_positive).squeeze(1)  # [P] flat b * HW + cell
+    positive_box = box[positive_index]
     positive_class = box_class[positive_box]
+    cls = torch.zeros(b_count * hw, len(classes), device=device)
+    cls[positive_index, positive_class] = 1.0
+    owner_boxes = boxes[positive_box]
     top = None if z_top is None else z_top.reshape(-1)[positive_index]
     reg = coder.encode(owner_boxes, centers[positive_index % hw], positive_class, top)
     return CellTargets(
-        cls=cls.view(batch.batch_size, h, w, len(classes)),
-        cls_weight=cls_weight.view(batch.batch_size, h, w),
+        cls=cls.view(b_count, h, w, len(classes)),
+        cls_weight=cls_weight.view(b_count, h, w),
         positive_index=positive_index,
         positive_class=positive_class,
         reg=reg,

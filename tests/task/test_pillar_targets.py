@@ -229,3 +229,105 @@ def test_code_weights_must_match_the_regression_width():
     for heading, values in (("sincos", 2), ("axis_sincos", 4), ("direct", 1)):
         six = build_task(load_config(None, ["loss.code_weights=[1, 1, 3, 1, 1, 3]", f"model.head.heading={heading}"]))
         assert six.code_weights.tolist() == [1, 1, 3, 1, 1, 3] + [1] * values
+
+
+def per_frame_targets(batch, grid, classes, min_box_points=1):
+    """The rules of the module docstring applied one frame and one box at a time (the
+    slow, obvious form): ``(cls [B, HW, K], cls_weight [B, HW], positive cells, boxes)``."""
+    import pillar_ext
+
+    h, w = grid.shape
+    centers = grid.cell_centers()
+    centers3 = torch.cat([centers, torch.zeros(h * w, 1)], dim=1)
+    box_class = classes.class_index(batch.labels)
+    learnable = (box_class >= 0) & (batch.num_points >= min_box_points)
+    cls = torch.zeros(batch.batch_size, h * w, len(classes))
+    weight = torch.ones(batch.batch_size, h * w)
+    positives, owners = [], []
+    for b in range(batch.batch_size):
+        mine = [i for i in range(batch.boxes.shape[0]) if batch.box_batch[i] == b and box_class[i] >= 0]
+        owner = torch.full((h * w,), -1, dtype=torch.int64)
+        for i in reversed(mine):  # the lowest index wins
+            inside = pillar_ext.points_in_boxes(centers3, batch.boxes[i : i + 1], bev_only=True) == 0
+            owner[inside] = i
+        claimed = owner.clone()
+        for i in reversed(mine):
+            col = math.floor((float(batch.boxes[i, 0]) - grid.origin[0]) / grid.cell[0])
+            row = math.floor((float(batch.boxes[i, 1]) - grid.origin[1]) / grid.cell[1])
+            if learnable[i] and not (owner == i).any() and 0 <= col < w and 0 <= row < h and owner[row * w + col] < 0:
+                claimed[row * w + col] = i
+        for cell in range(h * w):
+            i = int(claimed[cell])
+            if i < 0:
+                continue
+            if learnable[i]:
+                cls[b, cell, box_class[i]] = 1.0
+                positives.append(b * h * w + cell)
+                owners.append(i)
+            else:
+                weight[b, cell] = 0.0
+        regions = batch.ignore_boxes[batch.ignore_box_batch == b]
+        if regions.shape[0]:
+            in_region = pillar_ext.points_in_boxes(centers3, regions, bev_only=True) >= 0
+            weight[b][in_region & (cls[b].sum(1) == 0)] = 0.0
+    return cls, weight, torch.tensor(positives, dtype=torch.int64), torch.tensor(owners, dtype=torch.int64)
+
+
+def crowded_batch(seed: int):
+    """Three frames of 24 random boxes (see the test below)."""
+    g = torch.Generator().manual_seed(seed)
+    batch_size, m = 3, 24
+    xy = torch.rand(m, 2, generator=g) * 10 - 5
+    size = torch.where(torch.rand(m, 1, generator=g) < 0.4, 0.3, 2.5) * (0.5 + torch.rand(m, 2, generator=g))
+    boxes = torch.cat(
+        [xy, torch.rand(m, 1, generator=g), size, torch.ones(m, 1), torch.rand(m, 1, generator=g) * 6.3], dim=1
+    )
+    boxes[:4, :2] = boxes[4:8, :2] + 0.05  # tiny boxes sharing a centre cell
+    labels = torch.where(torch.rand(m, generator=g) < 0.8, TYPE_VEHICLE, TYPE_PEDESTRIAN)
+    num_points = torch.where(torch.rand(m, generator=g) < 0.8, 50, 0)
+    box_batch = torch.randint(0, batch_size, (m,), generator=g)
+    ignore = {b: [[float(torch.rand(1, generator=g)) * 4 - 2, 1.0, 0.0, 3.0, 2.0, 1.0, 0.3]] for b in (0, 2)}
+    batch = frames_with(boxes, labels.tolist(), num_points.tolist(), box_batch.tolist(), batch_size, ignore)
+    return batch
+
+
+@pytest.mark.parametrize("all_frames_at_once", [False, True], ids=["cpu_path", "gpu_path"])
+@pytest.mark.parametrize("seed", range(6))
+def test_the_batched_assignment_equals_the_frame_by_frame_rules(seed, all_frames_at_once, monkeypatch):
+    """Random crowded batches: overlapping boxes, tiny boxes (centre-cell fallback, several
+    wanting one cell), boxes off the grid, other classes, empty boxes, ignore regions. Both
+    the CPU's frame-by-frame membership tests and the GPU's one test of all frames."""
+    import pillar_od.task.pillar as pillar
+
+    monkeypatch.setattr(pillar, "ALL_FRAMES_AT_ONCE_ON_CPU", all_frames_at_once)
+    batch = crowded_batch(seed)
+    table = ClassTable(VEHICLE)
+    targets = assign_cell_targets(batch, GRID, table, BoxCoder(table.priors, "direct"))
+    cls, weight, positives, owners = per_frame_targets(batch, GRID, table)
+    assert targets.positive_index.numel() > 3  # the scene has positives to compare
+    assert (weight == 0).any()
+    assert torch.equal(targets.cls.reshape(cls.shape), cls)
+    assert torch.equal(targets.cls_weight.reshape(weight.shape), weight)
+    order = torch.argsort(positives)
+    assert torch.equal(targets.positive_index, positives[order])
+    assert torch.equal(targets.boxes, batch.boxes[owners[order]])
+
+
+def test_two_tiny_boxes_wanting_one_cell_give_it_to_the_first():
+    boxes = [[0.5, 0.5, 0.5, 0.2, 0.2, 1.0, 0.0], [0.6, 0.6, 0.5, 0.2, 0.2, 1.0, 0.0]]
+    targets = assign(boxes)
+    assert targets.positive_index.tolist() == [4 * 8 + 4]
+    assert torch.equal(targets.boxes, torch.tensor(boxes[:1]))
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("seed", range(3))
+def test_the_cuda_assignment_equals_the_cpu_one(seed):
+    batch = crowded_batch(seed)
+    table = ClassTable(VEHICLE)
+    coder = BoxCoder(table.priors, "direct")
+    cpu = assign_cell_targets(batch, GRID, table, coder)
+    cuda = assign_cell_targets(batch.to("cuda"), GRID, table, coder)
+    for name in ("cls", "cls_weight", "positive_index", "positive_class", "boxes"):
+        assert torch.equal(getattr(cuda, name).cpu(), getattr(cpu, name)), name
+    torch.testing.assert_close(cuda.reg.cpu(), cpu.reg)
