@@ -6,7 +6,8 @@
 #   bash tools/gpu_checks.sh                 # build + tests + benchmarks
 #   bash tools/gpu_checks.sh tests bench_ops # only some steps (build always runs first)
 #
-# Steps: tests, bench_ops, bench_decoration, bench_model, train (a short synthetic_full run; see
+# Steps: tests, bench_ops, bench_decoration, bench_model, bench_train (the training step; see
+# BENCH_TRAIN_ARGS and .baseline/), train (a short synthetic_full run; see
 # TRAIN_ARGS), headings (tools/compare_headings.py; see HEADING_ARGS), ablate (tools/ablate.py;
 # see ABLATE_ARGS: the table and its options; ABLATE_TIMEOUT), ablate_bg (the same, started
 # before the CUDA tests and run beside them).
@@ -77,6 +78,22 @@ fi
 if want bench_decoration; then
   step "decoration benchmark (fused op against the torch chain, Waymo-scale frame)"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_decoration.py --device cuda --json "$OUT/bench_decoration.json" 2>&1 | tee "$OUT/bench_decoration.txt"
+  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+fi
+if want bench_train; then
+  # The real training step; with a baseline tree carried in .baseline/ (its pillar_od/, e.g.
+  # `git archive <commit> pillar_od | tar -x -C .baseline`), that version too, in the same job.
+  args=${BENCH_TRAIN_ARGS:---preset waymo_vehicle ablation_vehicle}
+  if [ -d .baseline/pillar_od ]; then
+    step "training step benchmark: baseline (.baseline)"
+    # shellcheck disable=SC2086
+    PYTHONPATH=$PWD/.baseline:$PYTHONPATH timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args \
+      --json "$OUT/bench_train_baseline.json" 2>&1 | tee "$OUT/bench_train_baseline.txt"
+  fi
+  step "training step benchmark"
+  # shellcheck disable=SC2086
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args --profile "$OUT/train_profile.txt" \
+    --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then

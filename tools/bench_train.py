@@ -1,0 +1,166 @@
+"""Training throughput of the real training step (``pillar_od.training.train_step``: forward,
+targets, loss, backward, clipping, Adam, schedule, EMA), and what feeds it.
+
+    python tools/bench_train.py --device cuda                         # waymo_vehicle, batch 2
+    python tools/bench_train.py --preset ablation_vehicle --batch 4
+    python tools/bench_train.py --device cuda --profile prof.txt      # + torch.profiler tables
+    python tools/bench_train.py --loader                              # + the DataLoader's pace
+
+Reports per preset: milliseconds per step (median of ``--iters``), frames/s, peak device
+memory, and with ``--profile`` the operators by device and by host time plus the host
+synchronisations per step (``aten::_local_scalar_dense``: ``.item()``/``bool(tensor)``;
+``aten::nonzero``; ``cudaStreamSynchronize``), which stall the CPU until the GPU has caught
+up and leave the GPU idle while the next kernels are queued. ``--loader`` times the
+preset's own DataLoader (workers, augmentation, collation) on this machine's cores.
+
+The step runs on pre-collated batches of synthetic frames without augmentation, so it
+measures the device path alone. Run it from another checkout (``PYTHONPATH=<tree>``) to
+compare two versions of the training code in one job.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+# After PYTHONPATH: a tree named there (the code to compare) wins over this checkout.
+sys.path.append(str(Path(__file__).resolve().parents[1]))
+
+from pillar_od import training
+from pillar_od.config import load_config
+from pillar_od.data.build import build_dataset
+from pillar_od.data.frame import collate
+from pillar_od.devices import autocast_dtype
+from pillar_od.distributed import DistInfo
+
+SYNC_EVENTS = ("aten::_local_scalar_dense", "aten::nonzero", "cudaStreamSynchronize", "cudaDeviceSynchronize")
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_preset(preset: str, args, device: torch.device) -> dict:
+    overrides = [f"train.batch_size={args.batch}", *args.set] if args.batch else list(args.set)
+    cfg = load_config(preset, overrides)
+    amp = autocast_dtype(cfg.train.amp, device)
+    val = build_dataset(cfg.data, "val")  # no augmentation: the same batches for every version
+    frames = [val[i] for i in range(min(args.frames, len(val)))]
+    b = cfg.train.batch_size
+    batches = [collate([frames[(k + j) % len(frames)] for j in range(b)]) for k in range(len(frames))]
+    if device.type == "cuda":
+        batches = [x.pin_memory() for x in batches]
+    state = training.build_state(cfg, DistInfo(device=device), 10_000, amp)
+    state.model.train()
+
+    def step(k: int) -> None:
+        training.train_step(state, batches[k % len(batches)], cfg, device, amp)
+
+    for k in range(args.warmup):
+        step(k)
+    sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for k in range(args.iters):
+        start = time.perf_counter()
+        step(k)
+        sync(device)
+        times.append((time.perf_counter() - start) * 1e3)
+    step_ms = statistics.median(times)
+    result = {
+        "preset": preset,
+        "batch": b,
+        "dtype": str(amp).replace("torch.", "") if amp else "fp32",
+        "points_per_frame": sum(f.points.shape[0] for f in frames) / len(frames),
+        "step_ms": step_ms,
+        "frames_per_s": b * 1e3 / step_ms,
+        "peak_memory_mb": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
+    }
+    if args.profile:
+        result["profile"] = profile_steps(step, args, device, preset)
+    if args.loader:
+        result["loader_frames_per_s"] = loader_pace(cfg, device, args.loader_batches)
+    return result
+
+
+def profile_steps(step, args, device: torch.device, preset: str) -> dict:
+    """``--profile-steps`` steps under torch.profiler: tables to ``--profile`` (appended)
+    and the host synchronisations per step."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities) as prof:
+        for k in range(args.profile_steps):
+            step(k)
+        sync(device)
+    averages = prof.key_averages()
+    counts = {e.key: e.count / args.profile_steps for e in averages if e.key in SYNC_EVENTS}
+    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    with open(args.profile, "a") as handle:
+        handle.write(f"## {preset} ({args.profile_steps} steps)\n\nper step: {json.dumps(counts)}\n\n")
+        handle.write(averages.table(sort_by=sort, row_limit=args.profile_rows) + "\n")
+        handle.write(averages.table(sort_by="self_cpu_time_total", row_limit=args.profile_rows) + "\n\n")
+    return {"syncs_per_step": counts}
+
+
+def loader_pace(cfg, device: torch.device, batches: int) -> float:
+    """Frames/s the preset's training DataLoader delivers on this machine (after its first batch)."""
+    data = training.build_data(cfg, DistInfo(device=device))
+    loader = iter(data.loader)
+    next(loader)
+    start, frames = time.perf_counter(), 0
+    for _ in range(batches):
+        frames += next(loader).batch_size
+    return frames / (time.perf_counter() - start)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--preset", nargs="+", default=["waymo_vehicle"], help="presets to measure")
+    parser.add_argument("--batch", type=int, help="frames per step (default: the preset's train.batch_size)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    parser.add_argument("--frames", type=int, default=4, help="distinct frames to rotate among")
+    parser.add_argument("--iters", type=int, default=20, help="timed steps")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed steps first")
+    parser.add_argument("--profile", help="append torch.profiler tables here")
+    parser.add_argument("--profile-steps", type=int, default=5)
+    parser.add_argument("--profile-rows", type=int, default=25)
+    parser.add_argument("--loader", action="store_true", help="also time the preset's DataLoader")
+    parser.add_argument("--loader-batches", type=int, default=20)
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+    if min(args.frames, args.iters, args.profile_steps, args.loader_batches) < 1 or args.warmup < 0:
+        parser.error("--frames, --iters, --profile-steps and --loader-batches must be positive, --warmup >= 0")
+    device = torch.device(args.device)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    print(f"# training step, {name}, torch {torch.__version__}, code from {Path(training.__file__).parents[1]}")
+    results = []
+    for preset in args.preset:
+        r = bench_preset(preset, args, device)
+        results.append(r)
+        mem = f"{r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] is not None else "-"
+        line = (
+            f"{preset}: batch {r['batch']} {r['dtype']}, {r['points_per_frame']:.0f} points/frame: "
+            f"{r['step_ms']:.1f} ms/step, {r['frames_per_s']:.1f} frames/s, peak {mem}"
+        )
+        if "profile" in r:
+            line += f"; syncs/step {r['profile']['syncs_per_step']}"
+        if "loader_frames_per_s" in r:
+            line += f"; loader {r['loader_frames_per_s']:.1f} frames/s"
+        print(line, flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
