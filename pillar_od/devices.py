@@ -45,3 +45,23 @@ def autocast(device: torch.device, dtype: torch.dtype | None):
     if dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=dtype)
+
+
+class DeviceCopies:
+    """A small constant CPU tensor and its copy on each device it is asked for, made once.
+
+    Copying a host tensor to a GPU with ``.to(device)`` waits for the copy to finish, which
+    stalls the host until the GPU has drained its queue: done every step for a lookup table
+    or the class priors, that is a pipeline stall per use.
+    """
+
+    def __init__(self, tensor: torch.Tensor):
+        self.cpu = tensor
+        self._copies: dict[torch.device, torch.Tensor] = {tensor.device: tensor}
+
+    def on(self, device: torch.device | str) -> torch.Tensor:
+        device = torch.device(device)
+        copy = self._copies.get(device)
+        if copy is None:
+            copy = self._copies[device] = self.cpu.to(device)
+        return copy

@@ -295,7 +295,9 @@ def test_a_diverged_loss_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monk
     real_loss = training.compute_loss
     real_init = training.LossWatch.__init__
 
-    def diverging(task, output, batch, calls=itertools.count()):
+    calls = itertools.count()
+
+    def diverging(task, output, batch):
         loss = real_loss(task, output, batch)
         return loss if next(calls) != 2 else type(loss)(**{**vars(loss), "total": loss.total * float("nan")})
 

@@ -7,7 +7,8 @@ of the class prior's size ``(l_p, w_p, h_p)`` at the cell centre and the prior's
 height ``z_p``. Anchor index ``((r * W + c) * K + k) * A + a`` (A = 2), the same order as
 the head's output channels ``k * A + a`` at cell (r, c).
 
-**Matching** (per frame, per class, against that frame's boxes of the class only), by
+**Matching** (per frame, per class, against that frame's boxes of the class only; computed
+for the whole batch at once, :func:`assign_anchor_targets`), by
 rotated BEV IoU (``pillar_ext.box_iou_bev``) with the class's ``ClassConfig.anchor_iou =
 (positive, negative)`` (0.6 / 0.45 vehicle, 0.5 / 0.35 pedestrian and cyclist, as
 PointPillars):
@@ -54,7 +55,7 @@ from ..data.frame import Batch
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder, Reference
 from .decode import Detections, nms_per_class, top_candidates
-from .pillar import ConvBranch, init_prediction_layers
+from .pillar import ConvBranch, init_prediction_layers, lifted_boxes, lifted_points
 
 if TYPE_CHECKING:
     from ..model.views import Grid
@@ -126,110 +127,126 @@ class AnchorTargets(Targets):
     """
 
 
-def anchor_box_iou(anchors: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-    """``[N, M]`` rotated BEV IoU of ``anchors [N, 7]`` and ``boxes [M, 7]``, computed only for
-    pairs whose BEV circumcircles overlap (the others are 0 exactly), so that a 256 x 256 map
-    of anchors costs an IoU per anchor near a box, not per anchor and box."""
-    iou = anchors.new_zeros(anchors.shape[0], boxes.shape[0])
-    if iou.numel() == 0:
-        return iou
-    radius_a = 0.5 * torch.hypot(anchors[:, 3], anchors[:, 4])
-    radius_b = 0.5 * torch.hypot(boxes[:, 3], boxes[:, 4])
-    distance = torch.cdist(anchors[:, :2], boxes[:, :2])
-    near = torch.nonzero(distance < radius_a[:, None] + radius_b[None, :])
-    if near.numel():
-        iou[near[:, 0], near[:, 1]] = pillar_ext.box_iou_bev(anchors[near[:, 0]], boxes[near[:, 1]], aligned=True)
-    return iou
-
-
-def match_anchors(
-    iou: torch.Tensor, learnable: torch.Tensor, positive_iou: float, negative_iou: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Matches anchors of one class in one frame to that frame's boxes of the class.
+def near_pairs(
+    anchors: torch.Tensor, boxes: torch.Tensor, box_class: torch.Tensor, num_classes: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every (anchor, box) pair of one class whose BEV circumcircles overlap, with its
+    rotated BEV IoU; every other pair of the class has IoU 0 exactly. So a 256 x 256 map of
+    anchors costs an IoU per anchor near a box, not per anchor and box.
 
     Args:
-        iou: ``[N, M]`` BEV IoU of the anchors and the boxes.
-        learnable: ``[M]`` bool: the box is learnt (else it only makes anchors ignored).
-        positive_iou, negative_iou: the class's thresholds.
+        anchors: ``[H * W * K * A, 7]`` (:func:`make_anchors`).
+        boxes: ``[M, 7]``; ``box_class [M]`` their class index (-1: no anchors of theirs).
 
     Returns:
-        ``(owner [N], weight [N])``: int64 index of the box a positive anchor regresses, -1
-        for the others; float 1 for positive and negative anchors, 0 for ignored ones (see
-        the module docstring for the rules).
+        ``(anchor [P], box [P], iou [P])``: anchor index, box index and IoU of each pair,
+        ordered by box, then anchor.
     """
-    n = iou.shape[0]
-    owner = torch.full((n,), -1, dtype=torch.int64, device=iou.device)
-    weight = torch.ones(n, device=iou.device)
-    if iou.shape[1] == 0:
-        return owner, weight
-    learnt = iou * learnable[None, :]  # boxes that are not learnt never match
-    best_iou, best_box = learnt.max(dim=1)
-    owner = torch.where(best_iou >= positive_iou, best_box, owner)
-    # The best anchor of every learnable box claims it. An anchor already above the positive
-    # threshold keeps its box (it has the highest IoU with it); of several boxes claiming the
-    # same anchor, the one of highest IoU wins.
-    box_best_iou, box_best_anchor = learnt.max(dim=0)
-    claims = torch.nonzero(learnable & (box_best_iou > 0)).squeeze(1)
-    claim = torch.zeros_like(learnt)
-    claim[box_best_anchor[claims], claims] = box_best_iou[claims]
-    claim_iou, claim_box = claim.max(dim=1)
-    owner = torch.where((owner < 0) & (claim_iou > 0), claim_box, owner)
-    positive = owner >= 0
-    unlearnt_iou = iou.masked_fill(learnable[None, :], 0.0).amax(dim=1)
-    ignored = ~positive & ((best_iou >= negative_iou) | ((unlearnt_iou > 0) & (unlearnt_iou >= negative_iou)))
-    weight = torch.where(ignored, 0.0, weight)
-    return owner, weight
+    a = len(ANCHOR_HEADINGS)
+    cells = anchors[:: num_classes * a, :2]  # [HW, 2] the anchors of a cell share its centre
+    radius_anchor = 0.5 * torch.hypot(anchors[: num_classes * a : a, 3], anchors[: num_classes * a : a, 4])  # [K]
+    radius_box = 0.5 * torch.hypot(boxes[:, 3], boxes[:, 4])
+    reach = radius_anchor[box_class.clamp(min=0)] + radius_box  # [M]
+    distance = torch.cdist(boxes[:, :2], cells, compute_mode="donot_use_mm_for_euclid_dist")
+    near = (distance < reach[:, None]) & (box_class >= 0)[:, None]  # [M, HW]
+    box, cell = torch.nonzero(near).unbind(1)
+    # Each (box, cell) pair is one pair per heading with the anchors of the box's class there.
+    first = (cell * num_classes + box_class[box]) * a
+    anchor = (first[:, None] + torch.arange(a, device=first.device)).reshape(-1)
+    box = box.repeat_interleave(a)
+    iou = pillar_ext.box_iou_bev(anchors[anchor], boxes[box], aligned=True)
+    return anchor, box, iou
+
+
+def _scatter_max(size: int, index: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``[size]`` the largest of ``values`` at each index, 0 where none is larger."""
+    out = values.new_zeros(size)
+    return out.scatter_reduce_(0, index, values, "amax")
+
+
+def _scatter_first(size: int, index: torch.Tensor, candidate: torch.Tensor, hit: torch.Tensor) -> torch.Tensor:
+    """``[size]`` int64 the smallest ``candidate`` among the ``hit`` entries at each index
+    (ties of a maximum go to the lowest index, as ``max(dim)`` does), ``-1`` where none."""
+    none = torch.iinfo(torch.int64).max
+    out = torch.full((size,), none, dtype=torch.int64, device=index.device)
+    out.scatter_reduce_(0, index, torch.where(hit, candidate, none), "amin")
+    return torch.where(out == none, -1, out)
 
 
 def assign_anchor_targets(
     batch: Batch, anchors: torch.Tensor, classes: ClassTable, coder: BoxCoder, min_box_points: int = 1
 ) -> AnchorTargets:
     """Targets of ``batch``'s ground truth for ``anchors [N_a, 7]`` (:func:`make_anchors`
-    of the output grid); see the module docstring for the rules."""
+    of the output grid); see the module docstring for the rules.
+
+    Every frame and class at once over the sparse (anchor, box) pairs of
+    :func:`near_pairs`: per-anchor and per-box maxima are scatter reductions, so the only
+    host synchronisations are the counts of pairs and of positives."""
     device = batch.boxes.device
     anchors = anchors.to(device)
     boxes = batch.boxes.float()
     k, a = len(classes), len(ANCHOR_HEADINGS)
-    n_a = anchors.shape[0]
-    anchor_class = torch.arange(n_a, device=device) // a % k
+    n_a, b_count = anchors.shape[0], batch.batch_size
+    size = b_count * n_a  # flat anchor index b * N_a + anchor
     box_class = classes.class_index(batch.labels.to(device))
     learnable = (box_class >= 0) & (batch.num_points.to(device) >= min_box_points)
     box_batch = batch.box_batch.to(device)
-    ignore_boxes, ignore_batch = batch.ignore_boxes.to(device).float(), batch.ignore_box_batch.to(device)
-    anchor_centres = torch.cat([anchors[:, :2], torch.zeros_like(anchors[:, :1])], dim=1)
 
-    cls = torch.zeros(batch.batch_size, n_a, device=device)
-    cls_weight = torch.ones(batch.batch_size, n_a, device=device)
-    positive_indices: list[torch.Tensor] = []
-    positive_boxes: list[torch.Tensor] = []
-    for b in range(batch.batch_size):
-        for c, config in enumerate(classes.classes):
-            mine = torch.nonzero(anchor_class == c).squeeze(1)
-            in_frame = torch.nonzero((box_batch == b) & (box_class == c)).squeeze(1)
-            if in_frame.numel() == 0:
-                continue
-            iou = anchor_box_iou(anchors[mine], boxes[in_frame])
-            assert config.anchor_iou is not None  # filled in ClassConfig.__post_init__
-            owner, weight = match_anchors(iou, learnable[in_frame], *config.anchor_iou)
-            cls_weight[b, mine] = weight
-            positive = torch.nonzero(owner >= 0).squeeze(1)
-            cls[b, mine[positive]] = 1.0
-            positive_indices.append(b * n_a + mine[positive])
-            positive_boxes.append(in_frame[owner[positive]])
-        regions = ignore_boxes[ignore_batch == b]
-        if regions.numel():
-            in_region = pillar_ext.points_in_boxes(anchor_centres, regions, bev_only=True) >= 0
-            cls_weight[b] = torch.where(in_region & (cls[b] == 0), 0.0, cls_weight[b])
+    anchor, box, iou = near_pairs(anchors, boxes, box_class, k)
+    flat = box_batch[box] * n_a + anchor
+    learnt = learnable[box]
+    learnt_iou = iou * learnt  # boxes that are not learnt never match
+    # Each anchor's best learnable box (positive at the class's threshold) ...
+    best_iou = _scatter_max(size, flat, learnt_iou)
+    best_box = _scatter_first(size, flat, box, learnt & (learnt_iou == best_iou[flat]))
+    thresholds = classes.anchor_iou(device)  # [K, 2]
+    anchor_class = torch.arange(size, device=device) // a % k
+    positive_iou, negative_iou = thresholds[anchor_class, 0], thresholds[anchor_class, 1]
+    owner = torch.where(best_iou >= positive_iou, best_box, -1)
+    # ... and each learnable box's best anchor, which it claims when that anchor is not
+    # positive already; of several boxes claiming one anchor, the one of highest IoU wins.
+    box_best_iou = _scatter_max(boxes.shape[0], box, learnt_iou)
+    box_best = _scatter_first(boxes.shape[0], box, flat, learnt & (learnt_iou == box_best_iou[box]))
+    claims = learnable & (box_best_iou > 0)
+    claimed = torch.where(claims, box_best, size)  # the spare slot `size` for the rest
+    claim_iou = _scatter_max(size + 1, claimed, box_best_iou)
+    everyone = torch.arange(boxes.shape[0], device=device)
+    claim_box = _scatter_first(size + 1, claimed, everyone, claims & (box_best_iou == claim_iou[claimed]))[:size]
+    owner = torch.where((owner < 0) & (claim_iou[:size] > 0), claim_box, owner)
+    positive = owner >= 0
+    # Ignored: neither positive nor clearly negative, or overlapping a box that is not learnt;
+    # only where the frame has boxes of the anchor's class (as matching a frame's class does).
+    unlearnt_iou = _scatter_max(size, flat, iou * ~learnt)
+    has_boxes = torch.zeros(b_count * k + 1, dtype=torch.bool, device=device)  # + a spare slot
+    has_boxes[torch.where(box_class >= 0, box_batch * k + box_class, b_count * k)] = True
+    frame_of_anchor = torch.arange(size, device=device) // n_a
+    ignored = ~positive & ((best_iou >= negative_iou) | ((unlearnt_iou > 0) & (unlearnt_iou >= negative_iou)))
+    ignored &= has_boxes[frame_of_anchor * k + anchor_class]
+    cls_weight = torch.where(ignored, 0.0, 1.0)
+    cls = positive.float()
+    if batch.ignore_boxes.shape[0]:
+        regions = batch.ignore_boxes.to(device).float()
+        region_frame = batch.ignore_box_batch.to(device)
+        cell_count = n_a // (k * a)
+        cells = anchors[:: k * a, :2].repeat(b_count, 1)
+        lifted = lifted_points(cells, torch.arange(b_count, device=device).repeat_interleave(cell_count))
+        in_region = pillar_ext.points_in_boxes(lifted, lifted_boxes(regions, region_frame), bev_only=False) >= 0
+        in_region = in_region.repeat_interleave(k * a)  # every anchor of the cell
+        cls_weight = torch.where(in_region & ~positive, 0.0, cls_weight)
 
-    if positive_indices:
-        positive_index, positive_box = torch.cat(positive_indices), torch.cat(positive_boxes)
-    else:
-        positive_index = torch.zeros(0, dtype=torch.int64, device=device)
-        positive_box = torch.zeros(0, dtype=torch.int64, device=device)
-    anchor = anchors[positive_index % n_a]
-    owner_boxes = boxes[positive_box]
-    reg = coder.encode_rows(owner_boxes, anchor_reference(anchor))
-    return AnchorTargets(cls=cls, cls_weight=cls_weight, positive_index=positive_index, reg=reg, boxes=owner_boxes)
+    positive_index = torch.nonzero(positive).squeeze(1)
+    # Ordered by frame, class, then anchor (the order matching one frame and class at a time gives).
+    order = torch.argsort((positive_index // n_a * k + anchor_class[positive_index]) * size + positive_index)
+    positive_index = positive_index[order]
+    owner_boxes = boxes[owner[positive_index]]
+    reg = coder.encode_rows(owner_boxes, anchor_reference(anchors[positive_index % n_a]))
+    return AnchorTargets(
+        cls=cls.view(b_count, n_a),
+        cls_weight=cls_weight.view(b_count, n_a),
+        positive_index=positive_index,
+        reg=reg,
+        boxes=owner_boxes,
+    )
 
 
 def anchor_reference(anchors: torch.Tensor) -> Reference:

@@ -9,6 +9,7 @@ class table, and the :class:`DetectionTask` interface the training loop and infe
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -17,6 +18,7 @@ import torch
 
 from ..config import ClassConfig, Config, ModelConfig
 from ..data.frame import Batch
+from ..devices import DeviceCopies
 from .box_coder import BoxCoder
 from .decode import Detections
 from .losses import code_weights, positive_normaliser, regression_sum, sigmoid_focal_loss
@@ -93,16 +95,23 @@ class ClassTable:
         self.type_ids = torch.tensor([c.type_id for c in classes], dtype=torch.int64)
         # [K, 4] (l_p, w_p, h_p, z_p)
         self.priors = torch.tensor([[*(c.size or ()), c.center_z] for c in classes], dtype=torch.float32)
-        self._index_of_type = torch.full((int(self.type_ids.max()) + 1,), -1, dtype=torch.int64)
-        self._index_of_type[self.type_ids] = torch.arange(len(classes))
+        index_of_type = torch.full((int(self.type_ids.max()) + 1,), -1, dtype=torch.int64)
+        index_of_type[self.type_ids] = torch.arange(len(classes))
+        self._index_of_type = DeviceCopies(index_of_type)
+        anchor_iou = [c.anchor_iou or (math.nan, math.nan) for c in classes]
+        self._anchor_iou = DeviceCopies(torch.tensor(anchor_iou, dtype=torch.float32))
 
     def __len__(self) -> int:
         return len(self.classes)
 
+    def anchor_iou(self, device: torch.device) -> torch.Tensor:
+        """``[K, 2]`` float32 the anchor head's (positive, negative) matching IoU per class."""
+        return self._anchor_iou.on(device)
+
     def class_index(self, labels: torch.Tensor) -> torch.Tensor:
         """``[M]`` int64 class index of Waymo type ids ``labels [M]``; -1 for types the model
         does not predict (they are background)."""
-        table = self._index_of_type.to(labels.device)
+        table = self._index_of_type.on(labels.device)
         known = (labels >= 0) & (labels < table.numel())
         return torch.where(known, table[labels.clamp(0, table.numel() - 1)], -1)
 
@@ -124,7 +133,8 @@ class DetectionTask(ABC):
         self.config = config
         self.class_table = ClassTable(config.model.classes)
         self.coder = box_coder(config.model)
-        self.code_weights = code_weights(config, self.coder)
+        weights = code_weights(config, self.coder)
+        self.code_weights = None if weights is None else DeviceCopies(weights)
 
     @abstractmethod
     def loss(self, output: Any, batch: Batch) -> LossTerms:  # output: the head's own type
@@ -133,6 +143,10 @@ class DetectionTask(ABC):
     @abstractmethod
     def predict(self, output: Any) -> list[Detections]:
         """Detections, one per frame of the batch, after NMS."""
+
+    def weights_on(self, device: torch.device) -> torch.Tensor | None:
+        """``[R]`` the ``loss.code_weights`` on ``device`` (None when unset)."""
+        return None if self.code_weights is None else self.code_weights.on(device)
 
     def detection_loss(
         self, logits: torch.Tensor, cls_weight: torch.Tensor, prediction: torch.Tensor, targets: Targets
@@ -147,7 +161,10 @@ class DetectionTask(ABC):
         normaliser = positive_normaliser(targets.num_positives, logits.device)
         cls = (focal * cls_weight).sum() / normaliser
         reg = (
-            regression_sum(self.coder, prediction, targets.reg, config.smooth_l1_sigma, self.code_weights) / normaliser
+            regression_sum(
+                self.coder, prediction, targets.reg, config.smooth_l1_sigma, self.weights_on(prediction.device)
+            )
+            / normaliser
         )
         total = config.cls_weight * cls + config.reg_weight * reg
         return LossTerms(total=total, cls=cls.detach(), reg=reg.detach(), num_positives=targets.num_positives)

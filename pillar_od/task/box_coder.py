@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..devices import DeviceCopies
 from ..geometry import wrap_angle
 from .heading import HeadingCoder, heading_coder
 
@@ -74,6 +75,7 @@ class BoxCoder:
         if position_scale not in POSITION_SCALES:
             raise ValueError(f"position_scale must be one of {list(POSITION_SCALES)}, got {position_scale!r}")
         self.priors = priors.float()
+        self._device_priors = DeviceCopies(self.priors)
         self.heading: HeadingCoder = heading_coder(heading)
         self.position_scale = position_scale
 
@@ -83,7 +85,7 @@ class BoxCoder:
         return 6 + self.heading.channels
 
     def _priors(self, class_index: torch.Tensor) -> torch.Tensor:
-        return self.priors.to(class_index.device)[class_index]
+        return self._device_priors.on(class_index.device)[class_index]
 
     def _scale(self, priors: torch.Tensor) -> torch.Tensor:
         """``[P, 2]`` the divisor of (dx, dy)."""

@@ -61,7 +61,7 @@ def regression_sum(
     each value times its ``weights [R]`` (``loss.code_weights``) when given."""
     per_value = smooth_l1(coder.difference(prediction, target), sigma)
     if weights is not None:
-        per_value = per_value * weights.to(per_value.device)
+        per_value = per_value * weights.to(per_value.device)  # a no-op for weights already there
     return per_value.sum()
 
 

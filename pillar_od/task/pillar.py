@@ -229,12 +229,12 @@ FRAME_LIFT = 4.0
 ALL_FRAMES_AT_ONCE_ON_CPU = False
 
 
-def _lifted(xy: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+def lifted_points(xy: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
     """``[M, 3]`` points ``(x, y, frame * FRAME_LIFT)`` of ``xy [M, 2]``."""
     return torch.cat([xy, (frame.to(xy.dtype) * FRAME_LIFT)[:, None]], dim=1)
 
 
-def _lifted_boxes(boxes: torch.Tensor, frame: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+def lifted_boxes(boxes: torch.Tensor, frame: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
     """``boxes [M, 7]`` moved to their frame's lifted plane, 1 m high; those not in ``keep``
     get zero length (a box of non-positive size contains nothing)."""
     lifted = boxes.clone()
@@ -260,7 +260,7 @@ def _owners(
     box that contains no cell centre takes the cell holding its own centre when no box owns
     it (the lowest such box when several want one cell). No host synchronisation."""
     hw = grid.shape[0] * grid.shape[1]
-    owner = pillar_ext.points_in_boxes(cells3, _lifted_boxes(boxes, box_batch, candidate), bev_only=False)
+    owner = pillar_ext.points_in_boxes(cells3, lifted_boxes(boxes, box_batch, candidate), bev_only=False)
     counts = torch.zeros(boxes.shape[0] + 1, dtype=torch.int64, device=owner.device)
     counts.index_add_(0, torch.where(owner >= 0, owner, boxes.shape[0]), torch.ones_like(owner))
     cell, inside = _cell_of(boxes[:, :2], grid)
@@ -322,7 +322,7 @@ def assign_cell_targets(
     b_count = batch.batch_size
     centers = grid.cell_centers(device=device)  # [HW, 2]
     frame_of_cell = torch.arange(b_count, device=device).repeat_interleave(hw)
-    cells3 = _lifted(centers.repeat(b_count, 1), frame_of_cell)  # [B * HW, 3]
+    cells3 = lifted_points(centers.repeat(b_count, 1), frame_of_cell)  # [B * HW, 3]
     box_class = classes.class_index(batch.labels.to(device))
     learnable = (box_class >= 0) & (batch.num_points.to(device) >= min_box_points)
     ignored = (box_class >= 0) & ~learnable
@@ -338,9 +338,7 @@ def assign_cell_targets(
     if batch.ignore_boxes.shape[0]:
         regions = batch.ignore_boxes.to(device).float()
         in_region = (
-            pillar_ext.points_in_boxes(
-                cells3, _lifted_boxes(regions, batch.ignore_box_batch.to(device)), bev_only=False
-            )
+            pillar_ext.points_in_boxes(cells3, lifted_boxes(regions, batch.ignore_box_batch.to(device)), bev_only=False)
             >= 0
         )
         cls_weight = torch.where(in_region & ~is_positive, 0.0, cls_weight)

@@ -19,7 +19,7 @@ from pillar_od.config import ClassConfig
 from pillar_od.data.frame import TYPE_PEDESTRIAN
 from pillar_od.model.views import Grid
 from pillar_od.task import BoxCoder, ClassTable
-from pillar_od.task.anchor import ANCHOR_HEADINGS, anchor_box_iou, assign_anchor_targets, make_anchors
+from pillar_od.task.anchor import ANCHOR_HEADINGS, anchor_reference, assign_anchor_targets, make_anchors, near_pairs
 
 from .test_pillar_targets import frames_with
 
@@ -152,9 +152,11 @@ def test_two_boxes_sharing_a_best_anchor_give_it_to_the_one_of_higher_iou():
     assert torch.equal(t.boxes, torch.tensor([small]))
 
 
-def test_the_near_pair_iou_equals_the_full_matrix():
+def test_the_near_pairs_hold_every_overlap_of_the_full_matrix():
     g = torch.Generator().manual_seed(0)
-    anchors = make_anchors(GRID, ClassTable(VEHICLE).priors)
+    classes = (*VEHICLE, ClassConfig(name="pedestrian", center_z=0.9))
+    table = ClassTable(classes)
+    anchors = make_anchors(GRID, table.priors)
     boxes = torch.cat(
         [
             torch.rand(12, 2, generator=g) * 10 - 5,
@@ -164,6 +166,116 @@ def test_the_near_pair_iou_equals_the_full_matrix():
         ],
         dim=1,
     )
+    box_class = torch.tensor([0, 1, -1] * 4)
+    anchor, box, iou = near_pairs(anchors, boxes, box_class, len(classes))
+    sparse = torch.zeros(anchors.shape[0], boxes.shape[0])
+    sparse[anchor, box] = iou
     full = pillar_ext.box_iou_bev(anchors, boxes)
-    assert bool((full > 0).any())
-    torch.testing.assert_close(anchor_box_iou(anchors, boxes), full, atol=0, rtol=0)
+    anchor_class = torch.arange(anchors.shape[0]) // A % len(classes)
+    full = full * (anchor_class[:, None] == box_class[None, :])  # a box matches anchors of its class only
+    assert bool((full > 0).any()) and bool((box_class[box] >= 0).all())
+    torch.testing.assert_close(sparse, full, atol=0, rtol=0)
+
+
+# ---- the rules one frame and one class at a time (the obvious, slow form) ----
+
+
+def reference_match(iou, learnable, positive_iou, negative_iou):
+    """Anchors of one class in one frame against that frame's boxes of the class: ``(owner,
+    weight)`` as the module docstring says, on the dense ``iou [N, M]``."""
+    n, m = iou.shape
+    owner = torch.full((n,), -1, dtype=torch.int64)
+    best_iou = torch.zeros(n)
+    for i in range(n):
+        for j in range(m):
+            if learnable[j] and iou[i, j] > best_iou[i]:
+                best_iou[i], owner[i] = iou[i, j], j if iou[i, j] >= positive_iou else owner[i]
+        if best_iou[i] < positive_iou:
+            owner[i] = -1
+    claims = {}  # anchor -> (iou, box), the highest-IoU claim of boxes whose best anchor it is
+    for j in range(m):
+        column = iou[:, j]
+        if learnable[j] and column.max() > 0:
+            i = int(torch.argmax(column))
+            if i not in claims or column[i] > claims[i][0]:
+                claims[i] = (float(column[i]), j)
+    for i, (_, j) in claims.items():
+        if owner[i] < 0:
+            owner[i] = j
+    weight = torch.ones(n)
+    for i in range(n):
+        unlearnt = max([float(iou[i, j]) for j in range(m) if not learnable[j]], default=0.0)
+        if owner[i] < 0 and (best_iou[i] >= negative_iou or (unlearnt > 0 and unlearnt >= negative_iou)):
+            weight[i] = 0.0
+    return owner, weight
+
+
+def reference_targets(batch, anchors, table, coder):
+    k = len(table)
+    n_a = anchors.shape[0]
+    anchor_class = torch.arange(n_a) // A % k
+    box_class = table.class_index(batch.labels)
+    learnable = (box_class >= 0) & (batch.num_points >= 1)
+    cls = torch.zeros(batch.batch_size, n_a)
+    weight = torch.ones(batch.batch_size, n_a)
+    index, owners = [], []
+    for b in range(batch.batch_size):
+        for c, config in enumerate(table.classes):
+            mine = torch.nonzero(anchor_class == c).squeeze(1)
+            in_frame = torch.nonzero((batch.box_batch == b) & (box_class == c)).squeeze(1)
+            if in_frame.numel() == 0:
+                continue
+            iou = pillar_ext.box_iou_bev(anchors[mine], batch.boxes[in_frame])
+            owner, w = reference_match(iou, learnable[in_frame], *config.anchor_iou)
+            weight[b, mine] = w
+            positive = torch.nonzero(owner >= 0).squeeze(1)
+            cls[b, mine[positive]] = 1.0
+            index.append(b * n_a + mine[positive])
+            owners.append(in_frame[owner[positive]])
+        regions = batch.ignore_boxes[batch.ignore_box_batch == b]
+        if regions.numel():
+            centres = torch.cat([anchors[:, :2], torch.zeros(n_a, 1)], dim=1)
+            in_region = pillar_ext.points_in_boxes(centres, regions, bev_only=True) >= 0
+            weight[b] = torch.where(in_region & (cls[b] == 0), 0.0, weight[b])
+    index = torch.cat(index) if index else torch.zeros(0, dtype=torch.int64)
+    owners = torch.cat(owners) if owners else torch.zeros(0, dtype=torch.int64)
+    return cls, weight, index, owners
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_batched_matching_equals_the_rules_one_frame_and_class_at_a_time(seed):
+    """Random crowded batches of two classes: overlapping boxes, boxes sharing a best
+    anchor, boxes without points, boxes off the grid, a frame without boxes, ignore regions."""
+    from .test_pillar_targets import crowded_batch
+
+    batch = crowded_batch(seed)
+    classes = (*VEHICLE, ClassConfig(name="pedestrian", center_z=0.9))
+    table = ClassTable(classes)
+    anchors = make_anchors(GRID, table.priors)
+    coder = BoxCoder(table.priors, "sincos")
+    targets = assign_anchor_targets(batch, anchors, table, coder)
+    cls, weight, index, owners = reference_targets(batch, anchors, table, coder)
+    assert index.numel() > 3 and bool((weight == 0).any())  # the scene has positives and ignored anchors
+    assert torch.equal(targets.cls, cls)
+    assert torch.equal(targets.cls_weight, weight)
+    assert torch.equal(targets.positive_index, index)
+    assert torch.equal(targets.boxes, batch.boxes[owners])
+    expected_reg = coder.encode_rows(batch.boxes[owners], anchor_reference(anchors[index % anchors.shape[0]]))
+    torch.testing.assert_close(targets.reg, expected_reg, atol=0, rtol=0)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("seed", range(3))
+def test_the_cuda_matching_equals_the_cpu_one(seed):
+    from .test_pillar_targets import crowded_batch
+
+    batch = crowded_batch(seed)
+    classes = (*VEHICLE, ClassConfig(name="pedestrian", center_z=0.9))
+    table = ClassTable(classes)
+    anchors = make_anchors(GRID, table.priors)
+    coder = BoxCoder(table.priors, "sincos")
+    cpu = assign_anchor_targets(batch, anchors, table, coder)
+    cuda = assign_anchor_targets(batch.to("cuda"), anchors, table, coder)
+    for name in ("cls", "cls_weight", "positive_index", "boxes"):
+        assert torch.equal(getattr(cuda, name).cpu(), getattr(cpu, name)), name
+    torch.testing.assert_close(cuda.reg.cpu(), cpu.reg)

@@ -224,11 +224,11 @@ def test_code_weights_must_match_the_regression_width():
     with pytest.raises(ValueError, match="code_weights has 3 entries"):
         build_task(load_config(None, ["loss.code_weights=[1, 2, 3]"]))
     task = build_task(load_config(None, ["loss.code_weights=[1, 1, 3, 1, 1, 3, 1, 2]"]))
-    assert task.code_weights.tolist() == [1, 1, 3, 1, 1, 3, 1, 2]
+    assert task.code_weights.cpu.tolist() == [1, 1, 3, 1, 1, 3, 1, 2]
     # Six weights are the offsets' whatever the heading form; its values weigh 1.
     for heading, values in (("sincos", 2), ("axis_sincos", 4), ("direct", 1)):
         six = build_task(load_config(None, ["loss.code_weights=[1, 1, 3, 1, 1, 3]", f"model.head.heading={heading}"]))
-        assert six.code_weights.tolist() == [1, 1, 3, 1, 1, 3] + [1] * values
+        assert six.code_weights.cpu.tolist() == [1, 1, 3, 1, 1, 3] + [1] * values
 
 
 def per_frame_targets(batch, grid, classes, min_box_points=1):
