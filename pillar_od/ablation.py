@@ -53,6 +53,8 @@ from typing import TextIO
 
 from .config import config_to_dict, load_config
 from .configtools import ConfigError, named_yaml, read_yaml
+from .data.synthetic.cache import FrameCache
+from .data.synthetic.generate import generate_frame
 
 ABLATION_DIR = Path(__file__).resolve().parents[1] / "configs" / "ablations"
 TRAIN_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "train.py"
@@ -180,10 +182,8 @@ def frame_cache_overrides(preset: str, out_dir: Path) -> tuple[str, ...]:
 
 def _cache_frames(job: tuple) -> int:
     """Generates and caches frames ``indices`` of ``split`` (one worker's share)."""
-    from .data.synthetic.cache import FrameCache
-    from .data.synthetic.generate import generate_frame
-
     config, split, indices = job
+    assert config.cache_dir, "prepare_frames passes cached configurations only"
     cache = FrameCache(config.cache_dir, config.cache_key())
     for index in indices:
         if not cache.path(split, index).is_file():
@@ -205,8 +205,7 @@ def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], worker
     jobs = []
     workers = workers or os.cpu_count() or 1
     for config in configs.values():
-        from .data.synthetic.cache import FrameCache
-
+        assert config.cache_dir  # only cached datasets were collected
         cache = FrameCache(config.cache_dir, config.cache_key())
         for split in ("train", "val"):
             missing = [i for i in range(config.num_frames(split)) if not cache.path(split, i).is_file()]
@@ -225,7 +224,7 @@ def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], worker
 
 def _finished_by_key(root: Path) -> dict[str, Path]:
     """``{key: run directory}`` of every finished run under ``root`` (all tables)."""
-    found = {}
+    found: dict[str, Path] = {}
     for key_file in sorted(Path(root).glob("*/*/seed*/key.txt")):
         if (key_file.parent / "metrics.json").is_file():
             found.setdefault(key_file.read_text().strip(), key_file.parent)

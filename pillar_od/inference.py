@@ -35,6 +35,7 @@ from .checkpoint import load_checkpoint
 from .config import Config, config_from_dict
 from .data.conventions import named_feature_columns
 from .model import PillarOD
+from .model.detector import check_point_chunk
 from .task import Detections, build_task
 
 # Rows per pass of the input checks (finite, in range, feature mapping): bounds their
@@ -86,11 +87,7 @@ class Detector:
         """``point_chunk``: clouds with more kept points than this run the network's
         point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
         detections, bounded memory); None runs every cloud at once."""
-        if point_chunk is not None and (
-            isinstance(point_chunk, bool) or not isinstance(point_chunk, int) or point_chunk < 1
-        ):
-            raise ValueError(f"point_chunk must be a positive int or None, got {point_chunk!r}")
-        self.point_chunk = point_chunk
+        self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.config = config
         self.task = build_task(config)

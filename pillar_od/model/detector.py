@@ -28,6 +28,15 @@ from .view_net import ViewNet
 from .views import BevView, build_views
 
 
+def check_point_chunk(point_chunk: int | None) -> int | None:
+    """``point_chunk`` itself when it is None or a positive int; raises ValueError otherwise."""
+    if point_chunk is not None and (
+        isinstance(point_chunk, bool) or not isinstance(point_chunk, int) or point_chunk < 1
+    ):
+        raise ValueError(f"point_chunk must be a positive int or None, got {point_chunk!r}")
+    return point_chunk
+
+
 class PillarOD(nn.Module):
     """The detector of Wang et al. (ECCV 2020), configured by :class:`ModelConfig`."""
 
@@ -116,11 +125,9 @@ class PillarOD(nn.Module):
             raise ValueError(
                 f"point_batch values must be in [0, batch_size={batch_size}), got [{int(point_batch.min())}, {int(point_batch.max())}]"
             )
-        if point_chunk is not None:
-            if isinstance(point_chunk, bool) or not isinstance(point_chunk, int) or point_chunk < 1:
-                raise ValueError(f"point_chunk must be a positive int or None, got {point_chunk!r}")
-            if points.shape[0] > point_chunk:
-                return self._forward_chunked(points, point_batch, batch_size, timer, point_chunk)
+        chunk = check_point_chunk(point_chunk)
+        if chunk is not None and points.shape[0] > chunk:
+            return self._forward_chunked(points, point_batch, batch_size, timer, chunk)
         cl = self.channels_last
 
         with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
