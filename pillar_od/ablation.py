@@ -213,11 +213,13 @@ def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], worker
     if not jobs:
         return 0
     started = time.monotonic()
-    # fork: the children inherit the imported modules (spawn would import torch again in each).
-    methods = multiprocessing.get_all_start_methods()
-    context = multiprocessing.get_context("fork" if "fork" in methods else None)
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
-        count = sum(pool.map(_cache_frames, jobs))
+    if workers == 1:
+        count = sum(map(_cache_frames, jobs))
+    else:
+        # spawn, not fork: a fork of a process with running threads (torch's) can deadlock.
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+            count = sum(pool.map(_cache_frames, jobs))
     print(f"cached {count} synthetic frames in {time.monotonic() - started:.0f} s", flush=True)
     return count
 
