@@ -51,6 +51,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+import torch
+
 from .config import config_to_dict, load_config
 from .configtools import ConfigError, named_yaml, read_yaml
 from .data.synthetic.cache import FrameCache
@@ -180,6 +182,10 @@ def frame_cache_overrides(preset: str, out_dir: Path) -> tuple[str, ...]:
     return (f"data.synthetic.cache_dir={Path(out_dir).resolve() / 'frames'}",)
 
 
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
 def _cache_frames(job: tuple) -> int:
     """Generates and caches frames ``indices`` of ``split`` (one worker's share)."""
     config, split, indices = job
@@ -217,8 +223,11 @@ def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], worker
         count = sum(map(_cache_frames, jobs))
     else:
         # spawn, not fork: a fork of a process with running threads (torch's) can deadlock.
+        # One torch thread per worker: 16 workers of 16 threads each on 16 cores took 186 s
+        # for 900 Waymo-like frames on the H100 machine (oversubscribed), instead of seconds.
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+        pool_size = min(workers, len(jobs))
+        with ProcessPoolExecutor(max_workers=pool_size, mp_context=context, initializer=_one_thread) as pool:
             count = sum(pool.map(_cache_frames, jobs))
     print(f"cached {count} synthetic frames in {time.monotonic() - started:.0f} s", flush=True)
     return count

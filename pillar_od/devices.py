@@ -7,6 +7,8 @@ here, so that ``train.amp`` means the same thing everywhere.
 from __future__ import annotations
 
 import contextlib
+import functools
+from collections.abc import Sequence
 
 import torch
 
@@ -65,3 +67,24 @@ class DeviceCopies:
         if copy is None:
             copy = self._copies[device] = self.cpu.to(device)
         return copy
+
+
+@functools.lru_cache(maxsize=512)
+def _constant(values: tuple, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.tensor(values, dtype=dtype, device=device)
+
+
+def constant_like(values: Sequence[float], like: torch.Tensor) -> torch.Tensor:
+    """``like.new_tensor(values)``, made once per (values, dtype, device) and reused: a small
+    constant (a grid's cell size, the sensor height) built from Python numbers on every call
+    is a host-to-device copy that stalls the host each time. The tensor is shared: never
+    modify it in place."""
+    return device_constant(values, like.dtype, like.device)
+
+
+def device_constant(values: Sequence, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
+    """``torch.tensor(values, dtype=dtype, device=device)`` made once and reused (see
+    :func:`constant_like`). Under ``torch.compile`` a fresh tensor (the graph holds it)."""
+    if torch.compiler.is_compiling():
+        return torch.tensor(list(values), dtype=dtype, device=device)
+    return _constant(tuple(values), dtype, torch.device(device))

@@ -311,3 +311,35 @@ def test_a_diverged_loss_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monk
     with pytest.raises(RuntimeError, match="the loss is nan at step 2; lower train.lr_peak"):
         training.train(cfg, tmp_path / "run", device="cpu")
     assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 2
+
+
+@pytest.mark.parametrize("head", ["pillar", "anchor", "point"])
+def test_a_training_step_builds_no_tensor_from_host_data(head):
+    """After the first step (which fills the per-device caches of constants), a step creates
+    no tensor from Python data (``aten::lift_fresh``): on a GPU each would be a host-to-device
+    copy that stalls the host until the GPU has drained its queue."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from pillar_od.data.build import build_dataset
+    from pillar_od.data.frame import collate
+    from pillar_od.distributed import DistInfo
+
+    extra = [] if head == "pillar" else ["model.head.height_features=false"]
+    cfg = load_config("synthetic_tiny", [f"model.head.type={head}", *extra])
+    frames = build_dataset(cfg.data, "val")
+    batch = collate([frames[0], frames[1]])
+    state = training.build_state(cfg, DistInfo(), 100, None)
+    state.model.train()
+    training.train_step(state, batch, cfg, torch.device("cpu"), None)
+
+    class CountLifts(TorchDispatchMode):
+        lifts = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten.lift_fresh.default:
+                CountLifts.lifts += 1
+            return func(*args, **(kwargs or {}))
+
+    with CountLifts():
+        training.train_step(state, batch, cfg, torch.device("cpu"), None)
+    assert CountLifts.lifts == 0

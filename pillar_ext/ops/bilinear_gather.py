@@ -17,6 +17,8 @@ def bilinear_gather(
     coords: torch.Tensor,
     batch_index: torch.Tensor | None = None,
     mode: str = "bilinear",
+    *,
+    check_index: bool = True,
 ) -> torch.Tensor:
     """Samples a feature grid at continuous positions.
 
@@ -26,6 +28,12 @@ def bilinear_gather(
             (r, c) covers [c, c+1) x [r, r+1) and holds its value at (c + 0.5, r + 0.5).
         batch_index: ``[N]`` int64 (int32 accepted) frame of each point, default all 0.
         mode: ``"bilinear"`` (the four surrounding cell centres) or ``"nearest"``.
+        check_index: check that ``batch_index`` lies in ``[0, B)`` before launching
+            (ValueError). On CUDA this reads two values back to the host, a stall of the
+            pipeline: pass False where the frames are known to be valid (the model's own
+            calls). Without the check nothing is read out of bounds: the CUDA kernel gives an
+            out-of-range frame's points zero features, the CPU kernel refuses them
+            (RuntimeError). Skipped under ``torch.compile``.
 
     Returns:
         ``[N, C]`` in the dtype of ``grid``. Neighbours outside the grid contribute zero. This
@@ -53,7 +61,7 @@ def bilinear_gather(
     check_tensor("batch_index", batch_index, dims=1, dtypes=INDEX_DTYPES)
     check_length("batch_index", batch_index, n, "coords")
     check_same_device(grid=grid, coords=coords, batch_index=batch_index)
-    if given and validating() and n > 0:
+    if given and check_index and validating() and n > 0:
         # Both bounds in one read-back (on CUDA, one host synchronisation).
         low, high = torch.stack(torch.aminmax(batch_index)).tolist()
         if low < 0 or high >= grid.shape[0]:

@@ -49,6 +49,7 @@ import pillar_ext
 from pillar_ext.ops import pillar_statistics as stats_columns
 
 from ..config import DecorationConfig, ModelConfig
+from ..devices import constant_like
 from .views import BevView, CylindricalView, Projection, build_view
 
 # Columns of pillar_statistics' [N, 13] output that each layout keeps, in its order.
@@ -226,7 +227,7 @@ class PointDecoration:
     def _release_features(self, view, xyz, point_batch, batch_size, projection, table=None) -> list[torch.Tensor]:
         valid = projection.valid[:, None]
         grid = view.grid
-        cell = xyz.new_tensor(grid.cell)
+        cell = constant_like(grid.cell, xyz)
         # Gridded axes: q - centre = (coords - (floor(coords) + 0.5)) * cell size.
         grid_offset = (projection.coords - view.cell_center_coords(projection.coords)) * cell
         frame = self._release_frame(view, xyz)

@@ -77,5 +77,6 @@ def gather_from_canvas(
 ) -> torch.Tensor:
     """``[N, C]`` features of ``canvas [B, C, H, W]`` at points' cell coordinates
     ``coords [N, 2]`` (column first, in the canvas's cells); 0 for points not ``valid``."""
-    sampled = pillar_ext.bilinear_gather(canvas, coords, point_batch, mode=mode)
+    # point_batch is valid by construction (collate; PillarOD.forward checks it on the CPU).
+    sampled = pillar_ext.bilinear_gather(canvas, coords, point_batch, mode=mode, check_index=False)
     return sampled * valid[:, None].to(sampled.dtype)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import BevGridConfig, CylindricalGridConfig, ModelConfig, SphericalGridConfig, XzGridConfig
+from ..devices import constant_like
 
 
 @dataclass(frozen=True)
@@ -113,8 +114,8 @@ class View(ABC):
     def project(self, xyz: torch.Tensor) -> Projection:
         """Cell coordinates and cell index of points ``xyz [N, 3]`` (float32 metres)."""
         uv = self.view_coordinates(xyz.float())
-        origin = uv.new_tensor(self.grid.origin)
-        cell = uv.new_tensor(self.grid.cell)
+        origin = constant_like(self.grid.origin, uv)
+        cell = constant_like(self.grid.cell, uv)
         coords = (uv - origin) / cell
         col, row = coords[:, 0].floor().long(), coords[:, 1].floor().long()
         h, w = self.grid.shape
@@ -155,7 +156,7 @@ class BevView(View):
         return Projection(coords=projection.coords, cell=torch.where(inside, projection.cell, -1))
 
     def center_offsets(self, xyz, coords):
-        cell = xyz.new_tensor(self.grid.cell)
+        cell = constant_like(self.grid.cell, xyz)
         return (coords - self.cell_center_coords(coords)) * cell
 
 
@@ -187,7 +188,7 @@ class CylindricalView(View):
     def center_offsets(self, xyz, coords):
         # Azimuth offset as arc length at the point's range, so both offsets are metres.
         rho = torch.linalg.vector_norm(xyz[:, :2], dim=1)
-        d = (coords - self.cell_center_coords(coords)) * xyz.new_tensor(self.grid.cell)
+        d = (coords - self.cell_center_coords(coords)) * constant_like(self.grid.cell, xyz)
         return torch.stack([d[:, 0] * rho, d[:, 1]], dim=1)
 
 
@@ -211,7 +212,7 @@ class SphericalView(View):
         )
 
     def _about_sensor(self, xyz):
-        rel = xyz - xyz.new_tensor([0.0, 0.0, self.sensor_height])
+        rel = xyz - constant_like([0.0, 0.0, self.sensor_height], xyz)
         distance = torch.linalg.vector_norm(rel, dim=1)
         return rel, distance
 
@@ -228,7 +229,7 @@ class SphericalView(View):
         # range, inclination at the distance to the sensor.
         rel, distance = self._about_sensor(xyz)
         rho = torch.linalg.vector_norm(rel[:, :2], dim=1)
-        d = (coords - self.cell_center_coords(coords)) * xyz.new_tensor(self.grid.cell)
+        d = (coords - self.cell_center_coords(coords)) * constant_like(self.grid.cell, xyz)
         return torch.stack([d[:, 0] * rho, d[:, 1] * distance], dim=1)
 
 
@@ -280,7 +281,7 @@ class XzView(View):
         return projection
 
     def center_offsets(self, xyz, coords):
-        cell = xyz.new_tensor(self.grid.cell)
+        cell = constant_like(self.grid.cell, xyz)
         return (coords - self.cell_center_coords(coords)) * cell
 
 

@@ -218,7 +218,7 @@ def assign_anchor_targets(
     # only where the frame has boxes of the anchor's class (as matching a frame's class does).
     unlearnt_iou = _scatter_max(size, flat, iou * ~learnt)
     has_boxes = torch.zeros(b_count * k + 1, dtype=torch.bool, device=device)  # + a spare slot
-    has_boxes[torch.where(box_class >= 0, box_batch * k + box_class, b_count * k)] = True
+    has_boxes.index_fill_(0, torch.where(box_class >= 0, box_batch * k + box_class, b_count * k), True)
     frame_of_anchor = torch.arange(size, device=device) // n_a
     ignored = ~positive & ((best_iou >= negative_iou) | ((unlearnt_iou > 0) & (unlearnt_iou >= negative_iou)))
     ignored &= has_boxes[frame_of_anchor * k + anchor_class]

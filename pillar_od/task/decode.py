@@ -22,6 +22,7 @@ import torch
 import pillar_ext
 
 from ..config import ClassConfig, DecodeConfig
+from ..devices import device_constant
 from ..geometry import wrap_angle
 
 
@@ -106,7 +107,7 @@ def nms_per_class(
     if len(kept) > 1:
         chosen = chosen[torch.argsort(scores[chosen], descending=True, stable=True)]
     chosen = chosen[: config.max_boxes]
-    type_ids = torch.tensor([c.type_id for c in classes], device=scores.device)
+    type_ids = device_constant([c.type_id for c in classes], torch.int64, scores.device)
     return Detections(boxes=boxes[chosen], scores=scores[chosen], labels=type_ids[class_index[chosen]])
 
 

@@ -239,7 +239,7 @@ def lifted_boxes(boxes: torch.Tensor, frame: torch.Tensor, keep: torch.Tensor | 
     get zero length (a box of non-positive size contains nothing)."""
     lifted = boxes.clone()
     lifted[:, 2] = frame.to(boxes.dtype) * FRAME_LIFT
-    lifted[:, 5] = 1.0
+    lifted[:, 5].fill_(1.0)
     if keep is not None:
         lifted[:, 3] = torch.where(keep, lifted[:, 3], torch.zeros_like(lifted[:, 3]))
     return lifted
@@ -347,7 +347,7 @@ def assign_cell_targets(
     positive_box = box[positive_index]
     positive_class = box_class[positive_box]
     cls = torch.zeros(b_count * hw, len(classes), device=device)
-    cls[positive_index, positive_class] = 1.0
+    cls.view(-1).index_fill_(0, positive_index * len(classes) + positive_class, 1.0)
     owner_boxes = boxes[positive_box]
     top = None if z_top is None else z_top.reshape(-1)[positive_index]
     reg = coder.encode(owner_boxes, centers[positive_index % hw], positive_class, top)

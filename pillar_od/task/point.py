@@ -41,6 +41,7 @@ import pillar_ext
 
 from ..config import ModelConfig
 from ..data.frame import Batch
+from ..devices import constant_like
 from ..model.layers import PointMLP
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder
@@ -73,8 +74,8 @@ class PointOutput:
 def grid_coordinates(xy: torch.Tensor, grid: Grid) -> torch.Tensor:
     """``[N, 2]`` continuous cell coordinates (column, row) of positions ``xy [N, 2]``
     (metres) on ``grid`` (x along columns, y along rows)."""
-    origin = xy.new_tensor(grid.origin)
-    cell = xy.new_tensor(grid.cell)
+    origin = constant_like(grid.origin, xy)
+    cell = constant_like(grid.cell, xy)
     return (xy - origin) / cell
 
 
@@ -108,7 +109,7 @@ class PointHead(nn.Module):
 
     def forward(self, features: torch.Tensor, inputs: HeadInputs) -> PointOutput:
         coords = grid_coordinates(inputs.points[:, :2].float(), inputs.grid)
-        gathered = pillar_ext.bilinear_gather(features, coords, inputs.point_batch, mode="bilinear")
+        gathered = pillar_ext.bilinear_gather(features, coords, inputs.point_batch, mode="bilinear", check_index=False)
         local = torch.cat([coords - torch.floor(coords) - 0.5, inputs.points[:, 2:3].float()], dim=1)
         gathered = torch.cat([gathered, local.to(gathered.dtype)], dim=1)
         return PointOutput(self.cls(gathered), self.reg(gathered), inputs.points, inputs.point_batch, inputs.batch_size)
@@ -172,7 +173,7 @@ def assign_point_targets(
     positive_box = owner[positive_index]
     positive_class = box_class[positive_box]
     cls = torch.zeros(n, len(classes), device=device)
-    cls[positive_index, positive_class] = 1.0
+    cls.view(-1).index_fill_(0, positive_index * len(classes) + positive_class, 1.0)
     owner_boxes = boxes[positive_box]
     reg = coder.encode(owner_boxes, points[positive_index, :2], positive_class)
     return PointTargets(cls, cls_weight, positive_index, reg, owner_boxes, positive_class)

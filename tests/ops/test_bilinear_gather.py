@@ -171,6 +171,22 @@ def test_batch_index_selects_the_frame_and_defaults_to_zero(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_check_index_false_reads_nothing_back_and_gives_the_same_features(device, monkeypatch):
+    grid = make_grid(3, 4, 5, 5, torch.float32, "channels_last", device)
+    coords = spread_coords(30, 5, 5, margin=0).float().to(device)
+    frames = torch.randint(0, 3, (30,), device=device)
+    checked = pillar_ext.bilinear_gather(grid, coords, frames)
+    with pytest.raises(ValueError, match=r"batch_index must lie in \[0, 3\)"):
+        pillar_ext.bilinear_gather(grid, coords, torch.full_like(frames, 3))
+
+    def no_read_back(*args, **kwargs):
+        raise AssertionError("check_index=False must not read batch_index back")
+
+    monkeypatch.setattr(torch, "aminmax", no_read_back)
+    assert torch.equal(pillar_ext.bilinear_gather(grid, coords, frames, check_index=False), checked)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
