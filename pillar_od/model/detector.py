@@ -132,8 +132,8 @@ class PillarOD(nn.Module):
 
         with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
             points = points.float()
-            keep = self.in_range(points)
-            points, point_batch = points[keep], point_batch[keep]
+            kept = torch.nonzero(self.in_range(points)).squeeze(1)  # one read-back for both tensors
+            points, point_batch = points[kept], point_batch[kept]
             xyz = points[:, :3]
             projections = [view.project(xyz) for view in self.views]
             bev = self.bev.project(xyz)

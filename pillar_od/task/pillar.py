@@ -75,11 +75,13 @@ def _cell_extreme(
     (metres) of the points over each cell of ``grid``; -inf / +inf where a cell has none."""
     h, w = grid.shape
     cell, inside = _cell_of(points[:, :2].float(), grid)
-    flat = point_batch[inside] * (h * w) + cell[inside]
+    # Points off the grid go to a spare last slot (no boolean mask: no host read-back).
+    spare = batch_size * h * w
+    flat = torch.where(inside, point_batch * (h * w) + cell, spare)
     empty = -math.inf if reduce == "amax" else math.inf
-    out = points.new_full((batch_size * h * w,), empty, dtype=torch.float32)
-    out.scatter_reduce_(0, flat, points[inside, 2].float(), reduce=reduce, include_self=True)
-    return out.view(batch_size, h * w)
+    out = points.new_full((spare + 1,), empty, dtype=torch.float32)
+    out.scatter_reduce_(0, flat, points[:, 2].float(), reduce=reduce, include_self=True)
+    return out[:spare].view(batch_size, h * w)
 
 
 def highest_returns(points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid) -> torch.Tensor:
