@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Everything that needs a CUDA GPU, in one go: build the extension for the card, run the
 # CUDA tests (CUDA kernels against the CPU kernels and the references), the op benchmarks and
-# the model benchmarks. Logs and JSON go to $OUT (default ./gpu-out).
+# the model benchmarks. Logs and JSON go to $OUT (default ./gpu-out); more than 8 files are
+# packed into $OUT/results.tgz at the end (a lease returns 8 files at most).
 #
 #   bash tools/gpu_checks.sh                 # build + tests + benchmarks
 #   bash tools/gpu_checks.sh tests bench_ops # only some steps (build always runs first)
@@ -140,4 +141,10 @@ runs = {str(p.parent.relative_to("runs/ablations")): json.loads(p.read_text()) f
 PY
 fi
 step "done (status $status)"
+# A lease returns at most 8 files: past that, everything but the library goes into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  tar czf /tmp/gpu-results.tgz -C "$OUT" --exclude='*.so' . &&
+    find "$OUT" -mindepth 1 ! -name '*.so' -delete && mv /tmp/gpu-results.tgz "$OUT/results.tgz" &&
+    echo "more than 8 result files: packed into $OUT/results.tgz"
+fi
 exit $status
