@@ -182,6 +182,9 @@ def frame_cache_overrides(preset: str, out_dir: Path) -> tuple[str, ...]:
     return (f"data.synthetic.cache_dir={Path(out_dir).resolve() / 'frames'}",)
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _one_thread() -> None:
     torch.set_num_threads(1)
 
@@ -199,7 +202,7 @@ def _cache_frames(job: tuple) -> int:
 
 def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], workers: int | None = None) -> int:
     """Fills the frame cache of every distinct synthetic dataset the unfinished ``runs`` train
-    and evaluate on, ``workers`` processes at once (default: every CPU core), so that the
+    and evaluate on, ``workers`` processes at once (default: every CPU core, at most 16), so that the
     runs read frames instead of generating them. Returns how many frames were missing."""
     configs = {}
     for run in runs:
@@ -209,7 +212,8 @@ def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], worker
         if data.dataset == "synthetic" and data.synthetic.cache_dir:
             configs[data.synthetic.cache_key()] = data.synthetic
     jobs = []
-    workers = workers or os.cpu_count() or 1
+    # Each worker is a fresh interpreter with torch (a few hundred MB): at most 16 by default.
+    workers = workers or min(os.cpu_count() or 1, 16)
     for config in configs.values():
         assert config.cache_dir  # only cached datasets were collected
         cache = FrameCache(config.cache_dir, config.cache_key())
@@ -223,12 +227,22 @@ def prepare_frames(runs: list[Run], preset: str, shared: tuple[str, ...], worker
         count = sum(map(_cache_frames, jobs))
     else:
         # spawn, not fork: a fork of a process with running threads (torch's) can deadlock.
-        # One torch thread per worker: 16 workers of 16 threads each on 16 cores took 186 s
-        # for 900 Waymo-like frames on the H100 machine (oversubscribed), instead of seconds.
+        # One thread per worker: 16 workers of 16 threads each on 16 cores took 186 s for
+        # 900 Waymo-like frames on the H100 machine (oversubscribed), instead of seconds.
+        # The thread pools read these when the child imports numpy and torch.
         context = multiprocessing.get_context("spawn")
         pool_size = min(workers, len(jobs))
-        with ProcessPoolExecutor(max_workers=pool_size, mp_context=context, initializer=_one_thread) as pool:
-            count = sum(pool.map(_cache_frames, jobs))
+        saved = {name: os.environ.get(name) for name in THREAD_VARIABLES}
+        os.environ.update(dict.fromkeys(THREAD_VARIABLES, "1"))
+        try:
+            with ProcessPoolExecutor(max_workers=pool_size, mp_context=context, initializer=_one_thread) as pool:
+                count = sum(pool.map(_cache_frames, jobs))
+        finally:
+            for name, value in saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
     print(f"cached {count} synthetic frames in {time.monotonic() - started:.0f} s", flush=True)
     return count
 

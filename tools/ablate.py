@@ -56,7 +56,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="let each run generate its synthetic frames (default: one cache under --out, filled first)",
     )
-    parser.add_argument("--frame-workers", type=int, help="processes filling the frame cache (default: all cores)")
+    parser.add_argument(
+        "--frame-workers", type=int, help="processes filling the frame cache (default: all cores, at most 16)"
+    )
     parser.add_argument("--report-only", action="store_true", help="train nothing; render what has finished")
     return parser.parse_args(argv)
 
