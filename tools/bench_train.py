@@ -38,13 +38,9 @@ from pillar_od.data.build import build_dataset
 from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
 from pillar_od.distributed import DistInfo
+from pillar_od.profiling import sync
 
 SYNC_EVENTS = ("aten::_local_scalar_dense", "aten::nonzero", "cudaStreamSynchronize", "cudaDeviceSynchronize")
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def bench_preset(preset: str, args, device: torch.device) -> dict:

@@ -242,17 +242,20 @@ def reference_targets(batch, anchors, table, coder):
     return cls, weight, index, owners
 
 
+def two_class_scene(seed: int):
+    """A random crowded batch (``crowded_batch``) with vehicle and pedestrian anchors:
+    ``(batch, class table, anchors, box coder)``."""
+    from .test_pillar_targets import crowded_batch
+
+    table = ClassTable((*VEHICLE, ClassConfig(name="pedestrian", center_z=0.9)))
+    return crowded_batch(seed), table, make_anchors(GRID, table.priors), BoxCoder(table.priors, "sincos")
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_the_batched_matching_equals_the_rules_one_frame_and_class_at_a_time(seed):
     """Random crowded batches of two classes: overlapping boxes, boxes sharing a best
     anchor, boxes without points, boxes off the grid, a frame without boxes, ignore regions."""
-    from .test_pillar_targets import crowded_batch
-
-    batch = crowded_batch(seed)
-    classes = (*VEHICLE, ClassConfig(name="pedestrian", center_z=0.9))
-    table = ClassTable(classes)
-    anchors = make_anchors(GRID, table.priors)
-    coder = BoxCoder(table.priors, "sincos")
+    batch, table, anchors, coder = two_class_scene(seed)
     targets = assign_anchor_targets(batch, anchors, table, coder)
     cls, weight, index, owners = reference_targets(batch, anchors, table, coder)
     assert index.numel() > 3 and bool((weight == 0).any())  # the scene has positives and ignored anchors
@@ -267,13 +270,7 @@ def test_the_batched_matching_equals_the_rules_one_frame_and_class_at_a_time(see
 @pytest.mark.cuda
 @pytest.mark.parametrize("seed", range(3))
 def test_the_cuda_matching_equals_the_cpu_one(seed):
-    from .test_pillar_targets import crowded_batch
-
-    batch = crowded_batch(seed)
-    classes = (*VEHICLE, ClassConfig(name="pedestrian", center_z=0.9))
-    table = ClassTable(classes)
-    anchors = make_anchors(GRID, table.priors)
-    coder = BoxCoder(table.priors, "sincos")
+    batch, table, anchors, coder = two_class_scene(seed)
     cpu = assign_anchor_targets(batch, anchors, table, coder)
     cuda = assign_anchor_targets(batch.to("cuda"), anchors, table, coder)
     for name in ("cls", "cls_weight", "positive_index", "boxes"):
