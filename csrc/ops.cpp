@@ -58,6 +58,11 @@ TORCH_LIBRARY(pillar_ext, m) {
   m.def(
       "nms_rotated(Tensor boxes, Tensor scores, Tensor? labels, float iou_threshold, "
       "str iou_type, int max_output=-1) -> Tensor");
+  // The same greedy pass with a static result shape: keep [N] int64, the kept indices first
+  // and -1 after them. Nothing is read back to the host (CUDA graphs, fixed-shape decoding).
+  m.def(
+      "nms_rotated_padded(Tensor boxes, Tensor scores, Tensor? labels, float iou_threshold, "
+      "str iou_type, int max_output=-1) -> Tensor");
 
   // Lowest index of the box strictly containing each point, -1 if none. [N] int64.
   m.def("points_in_boxes(Tensor points, Tensor boxes, bool bev_only) -> Tensor");

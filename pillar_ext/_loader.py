@@ -27,6 +27,7 @@ OP_NAMES = (
     "bilinear_gather_backward",
     "box_iou",
     "nms_rotated",
+    "nms_rotated_padded",
     "points_in_boxes",
     "pillar_statistics",
 )
@@ -67,7 +68,10 @@ if not LOADED and NOT_LOADED_REASON != "PILLAR_EXT_FORCE_REFERENCE is set":
 def _has_kernel(op: str, dispatch_key: str) -> bool:
     if not LOADED:
         return False
-    return torch._C._dispatch_has_kernel_for_dispatch_key(f"pillar_ext::{op}", dispatch_key)
+    try:
+        return torch._C._dispatch_has_kernel_for_dispatch_key(f"pillar_ext::{op}", dispatch_key)
+    except RuntimeError:  # a library built before the op existed: its reference runs
+        return False
 
 
 # {device type: {op name: has a compiled kernel}}, fixed at import.

@@ -20,6 +20,17 @@ the checkpoint's ``data`` point features): one the model takes but the cloud lac
 one the cloud has but the model does not take is dropped (both warned). Without names the
 columns are taken by position: fewer than the model's are padded with zeros (warned), extra
 ones dropped (warned).
+
+The static-shape frame path (``Detector(..., capacity=N)``): the prepared points are copied
+into buffers of ``capacity`` rows and the network runs with a point mask
+(``PillarOD.forward(point_mask=...)``) and the padded decoding
+(:meth:`DetectionTask.predict_padded`): no shape depends on the data and nothing is read
+back to the host until the detections are unpadded. With ``cuda_graph=True`` (CUDA only)
+that whole frame, network, decoding and NMS, is captured once per batch size (and autocast
+dtype) as a CUDA graph and replayed: one launch instead of hundreds of small kernels. The
+detections are those of the default path (to float rounding in the MLPs, whose kernels
+block by row count). A batch with more points than ``capacity`` runs the default path, with
+a warning.
 """
 
 from __future__ import annotations
@@ -36,7 +47,8 @@ from .config import Config, config_from_dict
 from .data.conventions import named_feature_columns
 from .model import PillarOD
 from .model.detector import check_point_chunk
-from .task import Detections, build_task
+from .task import Detections, DetectionTask, build_task
+from .task.decode import PaddedDetections
 
 # Rows per pass of the input checks (finite, in range, feature mapping): bounds their
 # temporaries to a few tens of MB whatever the cloud's size.
@@ -74,6 +86,88 @@ def feature_columns(
     return named_feature_columns(width, feature_names, model_features, source, stacklevel=4)
 
 
+class StaticFrames:
+    """The static-shape frame path of a :class:`Detector` for one batch size: input buffers
+    of ``capacity`` rows, the masked forward and the padded decoding, optionally captured as
+    a CUDA graph (see the module docstring).
+
+    ``StaticFrames(model, task, capacity, width, batch_size, device, cuda_graph)(clouds)``
+    takes ``batch_size`` prepared clouds ``[N_i, width]`` on ``device`` (``sum N_i <=
+    capacity``) and returns their :class:`~pillar_od.task.decode.PaddedDetections`, which
+    the next call overwrites when a graph runs (copy or unpad them first)."""
+
+    def __init__(
+        self,
+        model: PillarOD,
+        task: DetectionTask,
+        capacity: int,
+        width: int,
+        batch_size: int,
+        device: torch.device,
+        cuda_graph: bool = False,
+    ):
+        self.model, self.task, self.capacity, self.batch_size = model, task, capacity, batch_size
+        self.points = torch.zeros((capacity, width), device=device)
+        self.point_batch = torch.zeros(capacity, dtype=torch.int64, device=device)
+        self.count = torch.zeros((), dtype=torch.int64, device=device)
+        self.rows = torch.arange(capacity, device=device)
+        self.cuda_graph = cuda_graph
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.output: PaddedDetections | None = None
+
+    def _frame(self) -> PaddedDetections:
+        """The whole frame on the buffers: nothing here reads back to the host."""
+        mask = self.rows < self.count
+        output = self.model(self.points, self.point_batch, self.batch_size, point_mask=mask)
+        return self.task.predict_padded(output)
+
+    def _capture(self) -> None:
+        # Warm-up runs on a side stream first (lazy initialisations, the constants cached per
+        # device, cuBLAS workspaces), as torch.cuda.graphs asks; then one captured run.
+        current = torch.cuda.current_stream(self.points.device)
+        side = torch.cuda.Stream(self.points.device)
+        side.wait_stream(current)
+        with torch.cuda.stream(side):
+            for _ in range(2):
+                self._frame()
+        current.wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.output = self._frame()
+
+    @torch.no_grad()
+    def __call__(self, clouds: list[torch.Tensor]) -> PaddedDetections:
+        if len(clouds) != self.batch_size:
+            raise ValueError(f"StaticFrames runs batches of {self.batch_size} clouds, got {len(clouds)}")
+        start = 0
+        for b, cloud in enumerate(clouds):
+            n = cloud.shape[0]
+            if start + n > self.capacity:
+                raise ValueError(f"the clouds have more than capacity={self.capacity} points")
+            self.points[start : start + n].copy_(cloud)
+            self.point_batch[start : start + n].fill_(b)
+            start += n
+        self.count.fill_(start)
+        if not self.cuda_graph:
+            return self._frame()
+        if self.graph is None:
+            self._capture()
+        assert self.graph is not None and self.output is not None
+        self.graph.replay()
+        return self.output
+
+
+def check_capacity(capacity: int | None, cuda_graph: bool, device: torch.device) -> int | None:
+    """``capacity`` itself when valid for :class:`Detector`; raises ValueError otherwise."""
+    if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1):
+        raise ValueError(f"capacity must be a positive int or None, got {capacity!r}")
+    if cuda_graph and capacity is None:
+        raise ValueError("cuda_graph=True needs a capacity (the graph's fixed number of point rows)")
+    if cuda_graph and device.type != "cuda":
+        raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
+    return capacity
+
+
 class Detector:
     """A trained :class:`PillarOD` with its decoding, in evaluation mode."""
 
@@ -83,18 +177,27 @@ class Detector:
         config: Config,
         device: torch.device | str | None = None,
         point_chunk: int | None = POINT_CHUNK,
+        capacity: int | None = None,
+        cuda_graph: bool = False,
     ):
         """``point_chunk``: clouds with more kept points than this run the network's
         point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
-        detections, bounded memory); None runs every cloud at once."""
+        detections, bounded memory); None runs every cloud at once.
+
+        ``capacity``: run batches of up to this many kept points on the static-shape frame
+        path (module docstring); ``cuda_graph``: replay that path as a CUDA graph (needs a
+        capacity and a CUDA device)."""
         self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        self.capacity = check_capacity(capacity, cuda_graph, self.device)
+        self.cuda_graph = cuda_graph
         self.config = config
         self.task = build_task(config)
         self.model = model.to(self.device).eval()
         if model.channels_last:
             # Module.to takes memory_format (torch's overloads for it omit the keyword).
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self._static: dict[tuple, StaticFrames] = {}
 
     @classmethod
     def from_checkpoint(
@@ -103,9 +206,12 @@ class Detector:
         device: torch.device | str | None = None,
         use_ema: bool = True,
         point_chunk: int | None = POINT_CHUNK,
+        capacity: int | None = None,
+        cuda_graph: bool = False,
     ) -> Detector:
         """Loads a training checkpoint (``tools/train.py``); ``device`` defaults to CUDA when
-        available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file."""
+        available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file. The
+        other arguments are the constructor's."""
         content = load_checkpoint(path)
         config = config_from_dict(content["config"])
         model = PillarOD(config.model)
@@ -113,19 +219,43 @@ class Detector:
         model.load_state_dict(weights)
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        return cls(model, config, device, point_chunk)
+        return cls(model, config, device, point_chunk, capacity, cuda_graph)
 
     @torch.no_grad()
     def detect_batch(self, clouds: list[torch.Tensor]) -> list[Detections]:
         """Detections of several clouds (each ``[N_i, 3 + F]``, already cleaned) at once."""
         if not clouds:
             return []
+        total = sum(c.shape[0] for c in clouds)
+        if self.capacity is not None:
+            if total <= self.capacity:
+                return self.static_frames(len(clouds))([c.to(self.device) for c in clouds]).frames()
+            warnings.warn(
+                f"{total} points exceed the static frame path's capacity={self.capacity}; this batch "
+                "runs the default path (the same detections, with host synchronisations)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         counts = torch.tensor([c.shape[0] for c in clouds])
         # One cloud (detect()): no concatenated copy of it.
         points = clouds[0].to(self.device) if len(clouds) == 1 else torch.cat([c.to(self.device) for c in clouds])
         point_batch = torch.repeat_interleave(torch.arange(len(clouds)), counts).to(self.device)
         results = self.task.predict(self.model(points, point_batch, len(clouds), point_chunk=self.point_chunk))
         return [Detections.empty(self.device) if n == 0 else r for r, n in zip(results, counts.tolist())]
+
+    def static_frames(self, batch_size: int) -> StaticFrames:
+        """The :class:`StaticFrames` of this detector for ``batch_size`` clouds (one per
+        batch size and autocast dtype: a CUDA graph bakes both in), made on first use."""
+        device = self.device.type
+        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
+        key = (batch_size, dtype)
+        if key not in self._static:
+            assert self.capacity is not None
+            width = 3 + self.config.model.point_features
+            self._static[key] = StaticFrames(
+                self.model, self.task, self.capacity, width, batch_size, self.device, self.cuda_graph
+            )
+        return self._static[key]
 
     @torch.no_grad()
     def prepare_points(

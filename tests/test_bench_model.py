@@ -36,3 +36,10 @@ def test_bench_model_on_the_cpu(tmp_path, capsys):
         result["stages"]["fp32"]
     )
     assert all(r["latency_ms"] > 0 and r["floor_ms"] > 0 for r in result["inference"])
+    # The CPU has no graph path; eager and static run in both dtypes.
+    assert sorted((r["path"], r["dtype"]) for r in result["inference"]) == [
+        ("eager", "bf16"),
+        ("eager", "fp32"),
+        ("static", "bf16"),
+        ("static", "fp32"),
+    ]

@@ -237,6 +237,26 @@ def test_detect_tool_point_chunk_gives_the_same_boxes(checkpoint, cloud, tmp_pat
     assert "--point-chunk must be >= 0" in capsys.readouterr().err
 
 
+def test_detect_tool_static_frame_path_gives_the_same_boxes(checkpoint, cloud, tmp_path, capsys):
+    """--capacity runs the static-shape path: the same boxes; --cuda-graph needs CUDA."""
+    path = tmp_path / "cloud.npy"
+    np.save(path, cloud)
+    results = []
+    for extra in ([], ["--capacity", str(len(cloud) + 1000)]):
+        out = tmp_path / f"out{len(extra)}"
+        args = [str(checkpoint), str(path), "--out", str(out), "--score-threshold", "0", "--device", "cpu"]
+        assert detect.main([*args, *extra]) == 0
+        results.append(json.loads((out / "cloud.json").read_text()))
+    assert len(results[0]["boxes"]) > 0
+    np.testing.assert_allclose(results[1]["boxes"], results[0]["boxes"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(results[1]["scores"], results[0]["scores"], rtol=1e-5, atol=1e-6)
+    assert results[1]["labels"] == results[0]["labels"]
+    assert detect.main([str(checkpoint), str(path), "--device", "cpu", "--capacity", "0"]) == 2
+    assert "capacity must be a positive int" in capsys.readouterr().err
+    assert detect.main([str(checkpoint), str(path), "--device", "cpu", "--capacity", "10", "--cuda-graph"]) == 2
+    assert "cuda_graph=True needs a CUDA device" in capsys.readouterr().err
+
+
 def test_detect_tool_errors_are_clear(checkpoint, tmp_path, capsys):
     odd = tmp_path / "odd.npy"
     np.save(odd, np.zeros((4, 5), np.float32))

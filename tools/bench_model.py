@@ -8,9 +8,12 @@ Inputs are frames of each preset's own dataset config (the Waymo presets use the
 synthetic sensor: about 180k points a frame), batch 1, rotated among ``--frames`` frames so
 that repeated runs do not measure the cache. For every preset:
 
-- inference (model + decoding + NMS) in float32 and in bf16 autocast, channels-last, eager
-  and with ``torch.compile`` of the dense networks (view CNNs, backbone, heads): median
-  latency (CUDA events on the GPU), frames per second, peak memory;
+- inference (model + decoding + NMS) in float32 and in bf16 autocast, channels-last, on
+  each frame path (``path``): ``eager`` (the default), ``compiled`` (``torch.compile`` of
+  the dense networks: view CNNs, backbone, heads), ``static`` (the static-shape path of
+  ``Detector(capacity=...)``: masked forward, padded decoding, no host synchronisation
+  until the detections are unpadded) and, on CUDA, ``graph`` (that path replayed as one
+  CUDA graph): median latency (CUDA events on the GPU), frames per second, peak memory;
 - time per stage in eager float32 and bf16 (decoration, point MLPs, scatter, view CNNs,
   gather, backbone, heads, decoding with NMS).
 - one training step (forward, targets, loss, backward, Adam) at ``--train-batch`` frames in
@@ -37,6 +40,7 @@ from pillar_od.config import load_config
 from pillar_od.data.build import build_dataset
 from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
+from pillar_od.inference import StaticFrames
 from pillar_od.model import PillarOD
 from pillar_od.profiling import StageTimer, median_ms, sync
 from pillar_od.task import build_task
@@ -100,14 +104,31 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     flops = counter.get_total_flops()
     result["gflops_per_frame"] = flops / 1e9
 
+    def static(dtype, cuda_graph: bool):
+        # One runner per dtype: a CUDA graph bakes the autocast dtype in.
+        capacity = max(points.shape[0] for points, _ in inputs)
+        width = 3 + m.point_features
+        runner = StaticFrames(model, task, capacity, width, 1, device, cuda_graph=cuda_graph)
+
+        def run(k):
+            with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+                runner([inputs[k][0]]).frames()
+
+        return run
+
     rates = {}  # measured matrix rate per dtype, TFLOP/s
-    variants = [(False, model)]
+    variants = [("eager", lambda dtype: infer(model, dtype))]
     if args.compile:
-        variants.append((True, compile_dense(model)))
-    for compiled, net in variants:
+        compiled_model = compile_dense(model)
+        variants.append(("compiled", lambda dtype: infer(compiled_model, dtype)))
+    if args.static:
+        variants.append(("static", lambda dtype: static(dtype, cuda_graph=False)))
+        if device.type == "cuda":
+            variants.append(("graph", lambda dtype: static(dtype, cuda_graph=True)))
+    for path, make_run in variants:
         for dtype_name in args.dtypes:
             dtype = DTYPES[dtype_name]
-            run = infer(net, dtype)
+            run = make_run(dtype)
             ms = median_ms(run, device, len(inputs), args.warmup, args.iters)
             if dtype_name not in rates:
                 rates[dtype_name] = matmul_tflops(device, dtype or torch.float32)
@@ -116,7 +137,8 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
             result["inference"].append(
                 {
                     "dtype": dtype_name,
-                    "compiled": compiled,
+                    "path": path,
+                    "compiled": path == "compiled",
                     "latency_ms": ms,
                     "fps": 1e3 / ms,
                     "peak_memory_mb": peak_memory_mb(device, lambda run=run: run(0)),
@@ -181,13 +203,11 @@ def print_report(results: list[dict], header: str) -> None:
         print(
             f"\n## {r['preset']}: {r['points_per_frame']:.0f} points/frame, {r['gflops_per_frame']:.1f} GFLOP/frame (forward)"
         )
-        print(
-            f"{'dtype':<6} {'compile':<8} {'latency ms':>11} {'FPS':>8} {'peak MB':>9} {'floor ms':>9} {'x floor':>8}"
-        )
+        print(f"{'dtype':<6} {'path':<9} {'latency ms':>11} {'FPS':>8} {'peak MB':>9} {'floor ms':>9} {'x floor':>8}")
         for row in r["inference"]:
             mem = f"{row['peak_memory_mb']:.0f}" if row["peak_memory_mb"] is not None else "-"
             print(
-                f"{row['dtype']:<6} {str(row['compiled']):<8} {row['latency_ms']:>11.2f} {row['fps']:>8.1f} {mem:>9} "
+                f"{row['dtype']:<6} {row['path']:<9} {row['latency_ms']:>11.2f} {row['fps']:>8.1f} {mem:>9} "
                 f"{row['floor_ms']:>9.3f} {row['x_floor']:>8.1f}"
             )
         for dtype, stages in r["stages"].items():
@@ -214,6 +234,12 @@ def main(argv=None) -> int:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="also time torch.compile (default: on CUDA)",
+    )
+    parser.add_argument(
+        "--static",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time the static-shape frame path (and its CUDA graph on CUDA)",
     )
     parser.add_argument("--frames", type=int, default=3, help="distinct input frames to rotate among")
     parser.add_argument("--iters", type=int, default=30, help="timed repetitions")

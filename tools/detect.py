@@ -5,6 +5,7 @@
     python tools/detect.py CKPT nuscenes.bin --bin-columns 5 --point-features intensity ring \\
         --intensity-scale 255 --origin-height 1.8
     python tools/detect.py CKPT cloud.pcd --out detections/ --score-threshold 0.3
+    python tools/detect.py CKPT cloud.npy --device cuda --capacity 200000 --cuda-graph
 
 Points are read by the custom dataset's reader (``pillar_od.data.custom.read_point_cloud``:
 ``.bin``, ``.npy``, ``.npz``, ``.pcd``, with every check the dataset makes) and converted as
@@ -68,6 +69,17 @@ def parse_args(argv=None) -> argparse.Namespace:
         f"large clouds, same boxes; default {POINT_CHUNK:,}; 0: all at once)",
     )
     parser.add_argument(
+        "--capacity",
+        type=int,
+        help="run the static-shape frame path with buffers of this many points (no host synchronisation "
+        "inside the frame; a larger cloud runs the default path, warned)",
+    )
+    parser.add_argument(
+        "--cuda-graph",
+        action="store_true",
+        help="replay the static-shape frame path as a CUDA graph (needs --capacity and a CUDA device)",
+    )
+    parser.add_argument(
         "--score-threshold", type=float, default=0.3, help="boxes drawn and written above this score (default 0.3)"
     )
     return parser.parse_args(argv)
@@ -129,7 +141,13 @@ def main(argv=None) -> int:
         device = check_device(args.device)
         if args.point_chunk < 0:
             raise ValueError(f"--point-chunk must be >= 0 (0: no chunks), got {args.point_chunk}")
-        detector = Detector.from_checkpoint(args.checkpoint, device=device, point_chunk=args.point_chunk or None)
+        detector = Detector.from_checkpoint(
+            args.checkpoint,
+            device=device,
+            point_chunk=args.point_chunk or None,
+            capacity=args.capacity,
+            cuda_graph=args.cuda_graph,
+        )
         points, origin_height = read_cloud(Path(args.points), detector, args)
     except (CheckpointError, ValueError) as exc:  # DataError is a ValueError
         print(f"error: {exc}", file=sys.stderr)

@@ -81,8 +81,22 @@ at::Tensor nms_rotated_cpu(const at::Tensor& boxes, const at::Tensor& scores,
   return order.index_select(0, positions);
 }
 
+// nms_rotated's result in an [N] buffer, -1 after the kept indices (the CUDA kernel's shape).
+at::Tensor nms_rotated_padded_cpu(const at::Tensor& boxes, const at::Tensor& scores,
+                                  const c10::optional<at::Tensor>& labels, double iou_threshold,
+                                  c10::string_view iou_type, int64_t max_output) {
+  const at::Tensor keep = nms_rotated_cpu(boxes, scores, labels, iou_threshold, iou_type,
+                                          max_output);
+  at::Tensor padded = at::full({boxes.size(0)}, -1, keep.options());
+  padded.narrow(0, 0, keep.size(0)).copy_(keep);
+  return padded;
+}
+
 }  // namespace
 
-TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) { m.impl("nms_rotated", &nms_rotated_cpu); }
+TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
+  m.impl("nms_rotated", &nms_rotated_cpu);
+  m.impl("nms_rotated_padded", &nms_rotated_padded_cpu);
+}
 
 }  // namespace pillar_ext

@@ -10,7 +10,8 @@
 //      serially in a register from the diagonal words, and then all threads OR the rows of
 //      the boxes it kept into the shared 'removed' bitset of the later blocks (one word per
 //      thread). It writes the kept indices and their count.
-//   4. Only the count is copied to the host, to size the result.
+//   4. Only the count is copied to the host, to size the result; nms_rotated_padded skips
+//      that copy and returns the whole [N] buffer, -1 after the kept indices.
 // The IoU is the shared geometry of box_geometry.h, compared as `double(iou) > threshold`,
 // exactly as on the CPU, so both devices keep the same boxes.
 #include <ATen/ATen.h>
@@ -126,15 +127,19 @@ __global__ void nms_resolve_kernel(const uint64_t* __restrict__ mask, int64_t n,
   if (t == 0) *count = kept;
 }
 
-at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
+// The greedy pass. padded = false: the kept indices (one read-back of their count sizes the
+// result); padded = true: all [N] slots, -1 after the kept indices, with no host read.
+at::Tensor nms_rotated_impl(const at::Tensor& boxes, const at::Tensor& scores,
                             const c10::optional<at::Tensor>& labels, double iou_threshold,
-                            c10::string_view iou_type, int64_t max_output) {
+                            c10::string_view iou_type, int64_t max_output, bool padded) {
   check_nms_args(boxes, scores, labels, iou_threshold, max_output, c10::DeviceType::CUDA);
   const geometry::IouType type = parse_iou_type(std::string(iou_type));
   const c10::cuda::CUDAGuard guard(boxes.device());
   const int64_t n = boxes.size(0);
   const at::TensorOptions index_options = boxes.options().dtype(at::kLong);
-  if (n == 0 || max_output == 0) return at::empty({0}, index_options);
+  if (n == 0 || max_output == 0) {
+    return padded ? at::full({n}, -1, index_options) : at::empty({0}, index_options);
+  }
   const int64_t col_blocks = (n + kBlockBoxes - 1) / kBlockBoxes;
   TORCH_CHECK(col_blocks <= kMaxColumnBlocks, "nms_rotated on CUDA takes at most ",
               kMaxColumnBlocks * kBlockBoxes, " boxes, got ", n,
@@ -148,7 +153,8 @@ at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
   const int64_t* labels_ptr = labels.has_value() ? sorted_labels.data_ptr<int64_t>() : nullptr;
 
   at::Tensor mask = at::empty({n, col_blocks}, index_options);
-  at::Tensor keep = at::empty({n}, index_options);
+  // Padded: the slots after the kept indices stay -1 (the resolve kernel writes only those).
+  at::Tensor keep = padded ? at::full({n}, -1, index_options) : at::empty({n}, index_options);
   at::Tensor count = at::empty({1}, index_options);
   uint64_t* mask_ptr = reinterpret_cast<uint64_t*>(mask.data_ptr<int64_t>());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
@@ -164,13 +170,29 @@ at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
       mask_ptr, n, col_blocks, order.data_ptr<int64_t>(), max_output, keep.data_ptr<int64_t>(),
       count.data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+  if (padded) return keep;
   // The one host synchronisation: the number of kept boxes sizes the result.
   const int64_t kept = count.item<int64_t>();
   return keep.narrow(0, 0, kept);
 }
 
+at::Tensor nms_rotated_cuda(const at::Tensor& boxes, const at::Tensor& scores,
+                            const c10::optional<at::Tensor>& labels, double iou_threshold,
+                            c10::string_view iou_type, int64_t max_output) {
+  return nms_rotated_impl(boxes, scores, labels, iou_threshold, iou_type, max_output, false);
+}
+
+at::Tensor nms_rotated_padded_cuda(const at::Tensor& boxes, const at::Tensor& scores,
+                                   const c10::optional<at::Tensor>& labels, double iou_threshold,
+                                   c10::string_view iou_type, int64_t max_output) {
+  return nms_rotated_impl(boxes, scores, labels, iou_threshold, iou_type, max_output, true);
+}
+
 }  // namespace
 
-TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) { m.impl("nms_rotated", &nms_rotated_cuda); }
+TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) {
+  m.impl("nms_rotated", &nms_rotated_cuda);
+  m.impl("nms_rotated_padded", &nms_rotated_padded_cuda);
+}
 
 }  // namespace pillar_ext

@@ -20,7 +20,7 @@ from ._checks import (
 IOU_TYPES = ("bev", "3d")
 
 
-def _nms(boxes, scores, labels, iou_threshold, iou_type, max_output):
+def _nms(boxes, scores, labels, iou_threshold, iou_type, max_output, padded):
     check_tensor("boxes", boxes, dims=2, dtypes=FLOAT_DTYPES, last=7)
     check_tensor("scores", scores, dims=1, dtypes=FLOAT_DTYPES)
     check_length("scores", scores, boxes.shape[0], "boxes")
@@ -40,14 +40,20 @@ def _nms(boxes, scores, labels, iou_threshold, iou_type, max_output):
         raise ValueError(f"max_output must be a non-negative int or None, got {max_output!r}")
     boxes = geometry_dtype(boxes)
     scores = geometry_dtype(scores)
-    if use_compiled("nms_rotated", boxes.device):
+    op = "nms_rotated_padded" if padded else "nms_rotated"
+    if use_compiled(op, boxes.device):
         limit = -1 if max_output is None else max_output
-        return torch.ops.pillar_ext.nms_rotated(boxes, scores, labels, threshold, iou_type, limit)
-    return nms_rotated_reference(boxes, scores, threshold, iou_type, labels, max_output)
+        return getattr(torch.ops.pillar_ext, op)(boxes, scores, labels, threshold, iou_type, limit)
+    return nms_rotated_reference(boxes, scores, threshold, iou_type, labels, max_output, padded=padded)
 
 
 def nms_rotated(
-    boxes: torch.Tensor, scores: torch.Tensor, iou_threshold: float, iou_type: str = "3d", max_output: int | None = None
+    boxes: torch.Tensor,
+    scores: torch.Tensor,
+    iou_threshold: float,
+    iou_type: str = "3d",
+    max_output: int | None = None,
+    padded: bool = False,
 ) -> torch.Tensor:
     """Greedy NMS of rotated boxes.
 
@@ -60,6 +66,9 @@ def nms_rotated(
         iou_type: ``"3d"`` (Waymo 3D IoU, :func:`box_iou_3d`) or ``"bev"``.
         max_output: keep at most this many (the highest scoring); the greedy pass stops
             there.
+        padded: return a result of static shape ``[N]``: the kept indices first, then -1.
+            Nothing is read back to the host (on CUDA the kept count stays on the device),
+            so the call can be captured in a CUDA graph and traced with static shapes.
 
     Returns:
         ``keep``: int64 indices into ``boxes``, in decreasing score order, on the input
@@ -69,7 +78,7 @@ def nms_rotated(
         device; only the number of kept boxes is read back (one synchronisation). CUDA
         takes up to 360,448 boxes (the mask needs N^2 / 8 bytes).
     """
-    return _nms(boxes, scores, None, iou_threshold, iou_type, max_output)
+    return _nms(boxes, scores, None, iou_threshold, iou_type, max_output, padded)
 
 
 def batched_nms_rotated(
@@ -79,11 +88,12 @@ def batched_nms_rotated(
     iou_threshold: float,
     iou_type: str = "3d",
     max_output: int | None = None,
+    padded: bool = False,
 ) -> torch.Tensor:
     """Per-label NMS in one call: boxes of different ``labels [N]`` (int64 or int32) never
     suppress each other. Otherwise as :func:`nms_rotated`; the result interleaves labels in
     decreasing score order and ``max_output`` bounds the total."""
-    return _nms(boxes, scores, labels, iou_threshold, iou_type, max_output)
+    return _nms(boxes, scores, labels, iou_threshold, iou_type, max_output, padded)
 
 
 if _loader.LOADED:
@@ -96,3 +106,13 @@ if _loader.LOADED:
         return boxes.new_empty((kept,), dtype=torch.int64)
 
     register_geometry_autocast("pillar_ext::nms_rotated")
+
+if _loader.LOADED and hasattr(torch.ops.pillar_ext, "nms_rotated_padded"):
+    # (A library built before the padded op existed lacks it: its wrapper runs the reference.)
+
+    @torch.library.register_fake("pillar_ext::nms_rotated_padded")
+    def _nms_rotated_padded_fake(boxes, scores, labels, iou_threshold, iou_type, max_output=-1):
+        torch._check(boxes.dim() == 2, lambda: "boxes must be [N, 7]")
+        return boxes.new_empty((boxes.shape[0],), dtype=torch.int64)
+
+    register_geometry_autocast("pillar_ext::nms_rotated_padded")

@@ -14,16 +14,22 @@ def nms_rotated_reference(
     iou_type: str = "3d",
     labels: torch.Tensor | None = None,
     max_output: int | None = None,
+    padded: bool = False,
 ) -> torch.Tensor:
     """Greedy NMS: visit boxes by decreasing score (equal scores: lower index first); keep a
     box unless its IoU with an already kept box is strictly greater than ``iou_threshold``.
     With ``labels``, only boxes of the same label suppress each other. Stops after
     ``max_output`` kept boxes. Returns the kept indices (int64, on the input device) in
-    visiting order.
+    visiting order; with ``padded``, in an ``[N]`` tensor with -1 after them.
 
     Each kept box is compared with the later boxes still alive, in float64 (the IoU of the
     reference :func:`box_iou_reference`) and against the threshold as a float64 number.
     """
+    if padded:
+        kept = nms_rotated_reference(boxes, scores, iou_threshold, iou_type, labels, max_output)
+        out = torch.full((boxes.shape[0],), -1, dtype=torch.int64, device=boxes.device)
+        out[: kept.numel()] = kept
+        return out
     n = boxes.shape[0]
     device = boxes.device
     if n == 0 or max_output == 0:

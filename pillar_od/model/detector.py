@@ -14,6 +14,8 @@ autocast.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 from torch import nn
 
@@ -25,7 +27,7 @@ from .decoration import PointDecoration
 from .layers import PointMLP, init_he_uniform, set_batch_norm
 from .pointnet import CanvasMax, gather_from_canvas, scatter_to_canvas
 from .view_net import ViewNet
-from .views import BevView, build_views
+from .views import BevView, Projection, build_views
 
 
 def check_point_chunk(point_chunk: int | None) -> int | None:
@@ -35,6 +37,14 @@ def check_point_chunk(point_chunk: int | None) -> int | None:
     ):
         raise ValueError(f"point_chunk must be a positive int or None, got {point_chunk!r}")
     return point_chunk
+
+
+def _only(projection: Projection, keep: torch.Tensor | None) -> Projection:
+    """``projection`` with the points outside ``keep [N]`` (bool) moved off the grid (cell
+    -1: no pillar, no statistics, zero gathered features); ``keep=None``: unchanged."""
+    if keep is None:
+        return projection
+    return replace(projection, cell=torch.where(keep, projection.cell, -1))
 
 
 class PillarOD(nn.Module):
@@ -93,6 +103,7 @@ class PillarOD(nn.Module):
         batch_size: int,
         timer=NULL_TIMER,
         point_chunk: int | None = None,
+        point_mask: torch.Tensor | None = None,
     ):
         """Runs the detector on a batch; returns the head's output (for the pillar head a
         :class:`pillar_od.task.pillar.PillarOutput`), which :mod:`pillar_od.task` turns into
@@ -108,6 +119,12 @@ class PillarOD(nn.Module):
                 that memory grows with the canvases rather than with the points; the output
                 is the same up to float rounding in the MLPs (see :meth:`_forward_chunked`).
                 Evaluation mode without gradients only; None runs all points at once.
+            point_mask: ``[N]`` bool, the static-shape forward (evaluation mode): every row
+                stays in place, those that are False here or out of range are ignored (no
+                pillar, no statistics, no gather, no candidate), and no shape depends on
+                the data, so the forward can be captured in a CUDA graph
+                (:class:`pillar_od.inference.Detector` with ``capacity``). The output
+                equals the cropped forward's up to float rounding in the MLPs.
         """
         f = self.config.point_features
         if points.dim() != 2 or points.shape[1] != 3 + f:
@@ -126,20 +143,30 @@ class PillarOD(nn.Module):
                 f"point_batch values must be in [0, batch_size={batch_size}), got [{int(point_batch.min())}, {int(point_batch.max())}]"
             )
         chunk = check_point_chunk(point_chunk)
-        if chunk is not None and points.shape[0] > chunk:
+        if point_mask is not None:
+            self._check_point_mask(point_mask, points, chunk)
+        elif chunk is not None and points.shape[0] > chunk:
             return self._forward_chunked(points, point_batch, batch_size, timer, chunk)
         cl = self.channels_last
 
         with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
             points = points.float()
-            kept = torch.nonzero(self.in_range(points)).squeeze(1)  # one read-back for both tensors
-            points, point_batch = points[kept], point_batch[kept]
+            keep = None
+            if point_mask is None:
+                kept = torch.nonzero(self.in_range(points)).squeeze(1)  # one read-back for both tensors
+                points, point_batch = points[kept], point_batch[kept]
+            else:
+                keep = point_mask & self.in_range(points)
             xyz = points[:, :3]
-            projections = [view.project(xyz) for view in self.views]
-            bev = self.bev.project(xyz)
-            decorated = self.decoration(
-                points, point_batch, batch_size, {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
-            )
+            projections = [_only(view.project(xyz), keep) for view in self.views]
+            bev = _only(self.bev.project(xyz), keep)
+            named = {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
+            if keep is not None:
+                # The decoration projects the views it lacks itself: hand it masked ones.
+                named.update(
+                    {v.name: _only(v.project(xyz), keep) for v in self.decoration.views if v.name not in named}
+                )
+            decorated = self.decoration(points, point_batch, batch_size, named)
 
         with timer.section("point_mlps"):
             x = self.pointnet(decorated)
@@ -169,7 +196,20 @@ class PillarOD(nn.Module):
         with timer.section("backbone"):
             features = self.backbone(canvas)
         with timer.section("heads"):
-            return self.heads(features, HeadInputs(self.output_grid, xyz, point_batch, batch_size))
+            return self.heads(features, HeadInputs(self.output_grid, xyz, point_batch, batch_size, keep))
+
+    def _check_point_mask(self, point_mask: torch.Tensor, points: torch.Tensor, chunk: int | None) -> None:
+        if point_mask.shape != (points.shape[0],) or point_mask.dtype != torch.bool:
+            raise ValueError(
+                f"point_mask must be a [{points.shape[0]}] bool tensor, got {tuple(point_mask.shape)} {point_mask.dtype}"
+            )
+        if self.training:
+            raise ValueError(
+                "point_mask: the static-shape forward needs evaluation mode (model.eval()); in "
+                "training mode batch norm would pool the padding rows too"
+            )
+        if chunk is not None and points.shape[0] > chunk:
+            raise ValueError(f"point_mask and point_chunk={chunk} exclude each other: {points.shape[0]} rows")
 
     def _forward_chunked(self, points, point_batch, batch_size, timer, chunk: int):
         """:meth:`forward` with the point-wise stages in chunks of ``chunk`` points.

@@ -54,7 +54,14 @@ from ..config import Config, ModelConfig
 from ..data.frame import Batch
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder, Reference
-from .decode import Detections, nms_per_class, top_candidates
+from .decode import (
+    Detections,
+    PaddedDetections,
+    nms_per_class,
+    padded_nms_per_class,
+    padded_top_candidates,
+    top_candidates,
+)
 from .pillar import ConvBranch, init_prediction_layers, lifted_boxes, lifted_points
 
 if TYPE_CHECKING:
@@ -289,16 +296,29 @@ class AnchorTask(DetectionTask):
         return self.detection_loss(logits, targets.cls_weight, prediction, targets)
 
     def predict(self, output: AnchorOutput) -> list[Detections]:
+        return self._decode_frames(output, padded=False)
+
+    def predict_padded(self, output: AnchorOutput) -> PaddedDetections:
+        return PaddedDetections.stack(self._decode_frames(output, padded=True))
+
+    def _decode_frames(self, output: AnchorOutput, padded: bool) -> list:
         anchors = self.anchors(output.grid, output.cls_logits.device)
         logits, reg = self._flat(output)
-        return [self.decode_frame(logits[b], reg[b], anchors) for b in range(logits.shape[0])]
+        return [self.decode_frame(logits[b], reg[b], anchors, padded) for b in range(logits.shape[0])]
 
-    def decode_frame(self, logits: torch.Tensor, reg: torch.Tensor, anchors: torch.Tensor) -> Detections:
+    def decode_frame(self, logits: torch.Tensor, reg: torch.Tensor, anchors: torch.Tensor, padded: bool = False):
         """Detections of one frame from ``logits [N_a]`` and residuals ``reg [N_a, R]`` of
-        ``anchors [N_a, 7]``."""
+        ``anchors [N_a, 7]``; with ``padded`` the fixed-shape ``(boxes, scores, labels,
+        count)`` of :func:`~pillar_od.task.decode.padded_nms_per_class`."""
         k, a = len(self.class_table), len(ANCHOR_HEADINGS)
-        values, anchor_index, _ = top_candidates(torch.sigmoid(logits), 1, self.config.decode)
+        decode, classes = self.config.decode, self.config.model.classes
+        if padded:
+            values, anchor_index, _, valid = padded_top_candidates(torch.sigmoid(logits), 1, decode)
+        else:
+            values, anchor_index, _ = top_candidates(torch.sigmoid(logits), 1, decode)
         class_index = anchor_index // a % k
         anchor = anchors[anchor_index]
         boxes = self.coder.decode_rows(reg[anchor_index], anchor_reference(anchor))
-        return nms_per_class(boxes, values, class_index, self.config.model.classes, self.config.decode)
+        if padded:
+            return padded_nms_per_class(boxes, values, class_index, valid, classes, decode)
+        return nms_per_class(boxes, values, class_index, classes, decode)

@@ -20,7 +20,7 @@ from ..config import ClassConfig, Config, ModelConfig
 from ..data.frame import Batch
 from ..devices import DeviceCopies
 from .box_coder import BoxCoder
-from .decode import Detections
+from .decode import Detections, PaddedDetections
 from .losses import code_weights, positive_normaliser, regression_sum, sigmoid_focal_loss
 
 if TYPE_CHECKING:  # pillar_od.model imports this module
@@ -37,12 +37,16 @@ class HeadInputs:
         points: ``[N, 3]`` float32 x, y, z of the points the model kept (in range).
         point_batch: ``[N]`` int64 frame of each point.
         batch_size: B.
+        point_mask: ``[N]`` bool, the rows that are kept points, in the static-shape forward
+            (``PillarOD.forward(point_mask=...)``: padding and out-of-range rows stay in
+            place); None: every row is one.
     """
 
     grid: Grid
     points: torch.Tensor
     point_batch: torch.Tensor
     batch_size: int
+    point_mask: torch.Tensor | None = None
 
 
 @dataclass
@@ -143,6 +147,11 @@ class DetectionTask(ABC):
     @abstractmethod
     def predict(self, output: Any) -> list[Detections]:
         """Detections, one per frame of the batch, after NMS."""
+
+    @abstractmethod
+    def predict_padded(self, output: Any) -> PaddedDetections:
+        """The detections of :meth:`predict` with static shapes and no read-back to the host
+        (:mod:`pillar_od.task.decode`): for the static-shape frame path and CUDA graphs."""
 
     def weights_on(self, device: torch.device) -> torch.Tensor | None:
         """``[R]`` the ``loss.code_weights`` on ``device`` (None when unset)."""

@@ -10,6 +10,13 @@ With ``decode.box_fusion_iou`` set, each kept box is then replaced by the score-
 mean of the candidates that overlap it (:func:`fuse_boxes`): every cell inside an object
 predicts it, the best-scoring cell is often not the best-placed one, and the mean of the
 cluster is placed better than any one member (docs/results.md).
+
+The padded variants (:func:`padded_top_candidates`, :func:`padded_nms_per_class`,
+:class:`PaddedDetections`) give the same detections with shapes fixed by the configuration
+alone and no read-back to the host: the candidates below the score threshold stay in place
+as invalid rows, the NMS returns its kept indices in a ``[T]`` buffer padded with -1, and
+every frame's result is ``max_boxes`` rows of which the first ``count`` are real. That is
+what a CUDA graph of the whole frame needs (``Detector(capacity=..., cuda_graph=True)``).
 """
 
 from __future__ import annotations
@@ -55,6 +62,38 @@ class Detections:
         )
 
 
+@dataclass
+class PaddedDetections:
+    """The detections of a batch in fixed-size tensors, best first per frame: row ``d`` of
+    frame ``b`` is real when ``d < count[b]``; padding rows hold zeros and label -1.
+
+    Attributes:
+        boxes: ``[B, M, 7]`` float32, ``M = decode.max_boxes`` (or fewer candidates).
+        scores: ``[B, M]`` float32.
+        labels: ``[B, M]`` int64 Waymo type ids.
+        count: ``[B]`` int64 real rows per frame.
+    """
+
+    boxes: torch.Tensor
+    scores: torch.Tensor
+    labels: torch.Tensor
+    count: torch.Tensor
+
+    @staticmethod
+    def stack(frames: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]) -> PaddedDetections:
+        """From one ``(boxes [M, 7], scores [M], labels [M], count [])`` per frame."""
+        boxes, scores, labels, count = (torch.stack(column) for column in zip(*frames))
+        return PaddedDetections(boxes, scores, labels, count)
+
+    def frames(self) -> list[Detections]:
+        """One :class:`Detections` per frame, copies of the real rows (one read of ``count``
+        to the host)."""
+        return [
+            Detections(self.boxes[b, :n].clone(), self.scores[b, :n].clone(), self.labels[b, :n].clone())
+            for b, n in enumerate(self.count.tolist())
+        ]
+
+
 def top_candidates(
     scores: torch.Tensor, num_classes: int, config: DecodeConfig
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -72,6 +111,119 @@ def top_candidates(
     keep = values >= config.score_threshold
     values, index = values[keep], index[keep]
     return values, index // num_classes, index % num_classes
+
+
+def padded_top_candidates(
+    scores: torch.Tensor, num_classes: int, config: DecodeConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`top_candidates` with a static shape: ``(values [T], candidate [T], class_index
+    [T], valid [T] bool)``, ``T = min(pre_nms_top_k, C * K)``, best first; the rows below
+    ``score_threshold`` are kept and marked invalid (they are the last ones)."""
+    top = min(config.pre_nms_top_k, scores.numel())
+    values, index = torch.topk(scores, top, sorted=True)
+    return values, index // num_classes, index % num_classes, values >= config.score_threshold
+
+
+def padded_nms_per_class(
+    boxes: torch.Tensor,
+    scores: torch.Tensor,
+    class_index: torch.Tensor,
+    valid: torch.Tensor,
+    classes: tuple[ClassConfig, ...],
+    config: DecodeConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`nms_per_class` with static shapes and no host read-back, for the candidates of
+    :func:`padded_top_candidates` (``boxes [T, 7]``, ``scores [T]`` best first,
+    ``class_index [T]``, ``valid [T]``). Returns ``(boxes [M, 7], scores [M], labels [M],
+    count [])``, ``M = min(max_boxes, T)``, the first ``count`` rows real.
+
+    The same boxes as :func:`nms_per_class` on the valid rows: each class's NMS runs over all
+    T candidates with the classes as labels (so other classes never suppress), and the
+    invalid rows score below every valid one, so they come last in the greedy pass and can
+    suppress nothing that counts. Equal scores are ordered as :func:`nms_per_class` orders
+    them: class first, then candidate order.
+    """
+    t = boxes.shape[0]
+    fusion = config.box_fusion_iou is not None
+    kept = torch.zeros(t + 1, dtype=torch.bool, device=boxes.device)  # row t: a sink for padding
+    fused = torch.cat([boxes, boxes.new_zeros((1, 7))]) if fusion else boxes
+    for i, c in enumerate(classes):
+        assert c.nms_iou is not None  # ClassConfig fills it
+        order = pillar_ext.batched_nms_rotated(
+            boxes, scores, class_index, c.nms_iou, iou_type=config.nms_iou_type, padded=True
+        )
+        position = order.clamp(min=0)
+        mine = (order >= 0) & (class_index[position] == i) & valid[position]
+        mine &= torch.cumsum(mine, 0) <= config.max_boxes  # nms_per_class's max_output
+        slot = torch.where(mine, position, t)
+        kept[slot] = True
+        if fusion:
+            assert config.box_fusion_iou is not None
+            members = valid & (class_index == i)
+            fused = padded_fuse_boxes(fused, boxes, scores, members, position, mine, config)
+    kept = kept[:t]
+    m = min(config.max_boxes, t)
+    ranked = torch.where(kept, scores, -1.0)
+    by_class = torch.argsort(class_index, stable=True)
+    order = by_class[torch.sort(ranked[by_class], descending=True, stable=True).indices[:m]]
+    count = kept.sum().clamp(max=m)
+    real = torch.arange(m, device=boxes.device) < count
+    type_ids = device_constant([c.type_id for c in classes], torch.int64, scores.device)
+    return (
+        torch.where(real[:, None], fused[order], 0.0),
+        torch.where(real, scores[order], 0.0),
+        torch.where(real, type_ids[class_index[order]], -1),
+        count,
+    )
+
+
+def padded_fuse_boxes(
+    out: torch.Tensor,
+    candidates: torch.Tensor,
+    scores: torch.Tensor,
+    members: torch.Tensor,
+    position: torch.Tensor,
+    mine: torch.Tensor,
+    config: DecodeConfig,
+) -> torch.Tensor:
+    """:func:`fuse_boxes` of one class with static shapes; returns ``out [T + 1, 7]`` (the
+    boxes so far, row T a sink) with the class's kept boxes replaced by their fused boxes.
+
+    Args:
+        candidates: ``[T, 7]`` every candidate; ``scores [T]``.
+        members: ``[T]`` bool, the candidates of the class that count (valid).
+        position: ``[T]`` candidate index of each NMS output slot, in NMS order.
+        mine: ``[T]`` bool, the slots that are the class's kept boxes (at most max_boxes).
+    """
+    t, m = candidates.shape[0], config.max_boxes
+    # The kept boxes compacted into m rows in NMS order (row m: a sink for the other slots).
+    row = torch.where(mine, torch.cumsum(mine, 0) - 1, m)
+    anchor_index = torch.zeros(m + 1, dtype=torch.int64, device=candidates.device).index_put_((row,), position)[:m]
+    anchor_ok = torch.zeros(m + 1, dtype=torch.bool, device=candidates.device).index_put_((row,), mine)[:m]
+    anchor = candidates[anchor_index]
+    iou = pillar_ext.box_iou_bev(anchor, candidates)
+    close = (iou >= config.box_fusion_iou) & anchor_ok[:, None] & members[None, :]  # [m, T]
+    slot = torch.where(anchor_ok, anchor_index, t)
+    # The first (best) kept box overlapping each candidate; entry T: a sink.
+    owner = torch.cat([close.to(torch.uint8).argmax(dim=0), close.new_zeros(1, dtype=torch.int64)])
+    owner[slot] = torch.arange(m, device=candidates.device)  # a kept box owns itself
+    owner = owner[:t]
+    is_anchor = torch.zeros(t + 1, dtype=torch.bool, device=candidates.device)
+    is_anchor[slot] = True
+    member = close.any(dim=0) | is_anchor[:t]
+    weight = torch.where(member, scores.float(), 0.0)
+    values = torch.where(member[:, None], candidates.float(), 0.0)
+    total = torch.zeros(m, device=candidates.device).index_add_(0, owner, weight)
+    mean = torch.zeros(m, 6, device=candidates.device).index_add_(0, owner, weight[:, None] * values[:, :6])
+    offset = wrap_angle(values[:, 6] - anchor[owner, 6].float())
+    offset = torch.where(offset.abs() > math.pi / 2, offset - torch.sign(offset) * math.pi, offset)
+    turn = torch.zeros(m, device=candidates.device).index_add_(0, owner, weight * offset)
+    total = total.clamp_min(torch.finfo(torch.float32).tiny)
+    heading = wrap_angle(anchor[:, 6].float() + turn / total)
+    result = torch.cat([mean / total[:, None], heading[:, None]], dim=1).to(out.dtype)
+    out = out.clone()
+    out[slot] = result
+    return out
 
 
 def nms_per_class(

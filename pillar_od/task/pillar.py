@@ -40,7 +40,14 @@ from ..data.frame import Batch
 from ..model.layers import conv_bn_relu
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder
-from .decode import Detections, nms_per_class, top_candidates
+from .decode import (
+    Detections,
+    PaddedDetections,
+    nms_per_class,
+    padded_nms_per_class,
+    padded_top_candidates,
+    top_candidates,
+)
 from .losses import positive_normaliser
 
 if TYPE_CHECKING:  # pillar_od.model imports the task package
@@ -69,12 +76,20 @@ class PillarOutput:
 
 
 def _cell_extreme(
-    points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid, reduce: str
+    points: torch.Tensor,
+    point_batch: torch.Tensor,
+    batch_size: int,
+    grid: Grid,
+    reduce: str,
+    point_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``[B, H * W]`` float32 the largest (``reduce="amax"``) or smallest (``"amin"``) z
-    (metres) of the points over each cell of ``grid``; -inf / +inf where a cell has none."""
+    (metres) of the points over each cell of ``grid``; -inf / +inf where a cell has none.
+    ``point_mask [N]`` bool: only these rows are points (None: all)."""
     h, w = grid.shape
     cell, inside = _cell_of(points[:, :2].float(), grid)
+    if point_mask is not None:
+        inside = inside & point_mask
     # Points off the grid go to a spare last slot (no boolean mask: no host read-back).
     spare = batch_size * h * w
     flat = torch.where(inside, point_batch * (h * w) + cell, spare)
@@ -84,10 +99,17 @@ def _cell_extreme(
     return out[:spare].view(batch_size, h * w)
 
 
-def highest_returns(points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid) -> torch.Tensor:
+def highest_returns(
+    points: torch.Tensor,
+    point_batch: torch.Tensor,
+    batch_size: int,
+    grid: Grid,
+    point_mask: torch.Tensor | None = None,
+) -> torch.Tensor:
     """``[B, H * W]`` float32 the highest z (metres) of the points over each cell of ``grid``
-    (x along columns, y along rows), -inf where a cell has none."""
-    return _cell_extreme(points, point_batch, batch_size, grid, "amax")
+    (x along columns, y along rows), -inf where a cell has none; ``point_mask [N]`` bool:
+    only these rows are points (None: all)."""
+    return _cell_extreme(points, point_batch, batch_size, grid, "amax", point_mask)
 
 
 def _window_cells(metres: float, grid: Grid) -> int:
@@ -112,14 +134,20 @@ HEIGHT_FEATURES = 6
 
 
 def height_features(
-    points: torch.Tensor, point_batch: torch.Tensor, batch_size: int, grid: Grid, top: torch.Tensor | None = None
+    points: torch.Tensor,
+    point_batch: torch.Tensor,
+    batch_size: int,
+    grid: Grid,
+    top: torch.Tensor | None = None,
+    point_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``[B, 6, H, W]`` float32 the LiDAR's height map on the output ``grid``, handed to the
     head beside the backbone's features (``HeadConfig.height_features``): per cell whether it
     has returns (1/0), its highest and lowest return, the highest return within
     :data:`ROOF_WINDOW_M` and the lowest within :data:`GROUND_WINDOW_M`, and whether that
     neighbourhood has returns (heights in metres, vehicle frame; 0 where there are none).
-    ``top [B, H * W]``: :func:`highest_returns` of the same points, when already computed.
+    ``top [B, H * W]``: :func:`highest_returns` of the same points, when already computed;
+    ``point_mask [N]`` bool: only these rows are points (None: all).
 
     The backbone's features carry absolute height poorly (a linear probe of the CPU model's
     backbone output explains 9% of the variance of the box centre's z; docs/results.md),
@@ -127,9 +155,9 @@ def height_features(
     """
     h, w = grid.shape
     if top is None:
-        top = highest_returns(points, point_batch, batch_size, grid)
+        top = highest_returns(points, point_batch, batch_size, grid, point_mask)
     top = top.view(batch_size, h, w)
-    low = _cell_extreme(points, point_batch, batch_size, grid, "amin").view(batch_size, h, w)
+    low = _cell_extreme(points, point_batch, batch_size, grid, "amin", point_mask).view(batch_size, h, w)
     occupied = torch.isfinite(top)
     roof = _window_max(top, _window_cells(ROOF_WINDOW_M, grid))
     ground = -_window_max(-low, _window_cells(GROUND_WINDOW_M, grid))
@@ -188,9 +216,13 @@ class PillarHead(nn.Module):
     def forward(self, features: torch.Tensor, inputs: HeadInputs) -> PillarOutput:
         z_top = None
         if self.z_from_points:
-            z_top = highest_returns(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid)
+            z_top = highest_returns(
+                inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid, inputs.point_mask
+            )
         if self.height_features:
-            heights = height_features(inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid, z_top)
+            heights = height_features(
+                inputs.points, inputs.point_batch, inputs.batch_size, inputs.grid, z_top, inputs.point_mask
+            )
             features = torch.cat([features, heights.to(features.dtype)], dim=1)
         reg = self.reg(features)
         iou = reg[:, self.box_channels :] if self.iou_score else None
@@ -404,6 +436,12 @@ class PillarTask(DetectionTask):
         return bce / positive_normaliser(targets.num_positives, logit.device)
 
     def predict(self, output: PillarOutput) -> list[Detections]:
+        return self._decode_frames(output, padded=False)
+
+    def predict_padded(self, output: PillarOutput) -> PaddedDetections:
+        return PaddedDetections.stack(self._decode_frames(output, padded=True))
+
+    def _decode_frames(self, output: PillarOutput, padded: bool) -> list:
         centers = output.grid.cell_centers(device=output.cls_logits.device)
         return [
             self.decode_frame(
@@ -412,6 +450,7 @@ class PillarTask(DetectionTask):
                 centers,
                 None if output.z_top is None else output.z_top[b],
                 None if output.iou_logits is None else output.iou_logits[b],
+                padded=padded,
             )
             for b in range(output.cls_logits.shape[0])
         ]
@@ -423,19 +462,29 @@ class PillarTask(DetectionTask):
         centers: torch.Tensor,
         z_top: torch.Tensor | None = None,
         iou_logits: torch.Tensor | None = None,
-    ) -> Detections:
+        padded: bool = False,
+    ):
         """Detections of one frame from ``cls_logits [K, H, W]``, ``box_regression [R, H, W]``,
         the output cell ``centers [H * W, 2]`` (metres), for a points z reference the cells'
         highest returns ``z_top [H * W]``, and with the IoU branch its ``iou_logits [1, H,
         W]``: then a cell's score is ``p_class^(1 - a) * p_iou^a`` with ``a =
-        decode.iou_score_weight`` (the IoU-rectified score of CIA-SSD and AFDetV2)."""
+        decode.iou_score_weight`` (the IoU-rectified score of CIA-SSD and AFDetV2).
+
+        Returns :class:`Detections`; with ``padded``, the fixed-shape ``(boxes, scores,
+        labels, count)`` of :func:`~pillar_od.task.decode.padded_nms_per_class`."""
         k = cls_logits.shape[0]
         probabilities = torch.sigmoid(cls_logits.float())
         if iou_logits is not None:
             a = self.config.decode.iou_score_weight
             probabilities = probabilities ** (1.0 - a) * torch.sigmoid(iou_logits.float()) ** a
         scores = probabilities.permute(1, 2, 0).reshape(-1)  # index = cell * K + class
-        values, cell, class_index = top_candidates(scores, k, self.config.decode)
+        decode, classes = self.config.decode, self.config.model.classes
+        if padded:
+            values, cell, class_index, valid = padded_top_candidates(scores, k, decode)
+        else:
+            values, cell, class_index = top_candidates(scores, k, decode)
         reg = box_regression.float().permute(1, 2, 0).reshape(-1, box_regression.shape[0])[cell]
         boxes = self.coder.decode(reg, centers[cell], class_index, None if z_top is None else z_top[cell])
-        return nms_per_class(boxes, values, class_index, self.config.model.classes, self.config.decode)
+        if padded:
+            return padded_nms_per_class(boxes, values, class_index, valid, classes, decode)
+        return nms_per_class(boxes, values, class_index, classes, decode)

@@ -45,7 +45,14 @@ from ..devices import constant_like
 from ..model.layers import PointMLP
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder
-from .decode import Detections, nms_per_class, top_candidates
+from .decode import (
+    Detections,
+    PaddedDetections,
+    nms_per_class,
+    padded_nms_per_class,
+    padded_top_candidates,
+    top_candidates,
+)
 from .pillar import init_prediction_layers
 
 if TYPE_CHECKING:
@@ -62,6 +69,8 @@ class PointOutput:
         points: ``[N, 3]`` float32 x, y, z of the points (metres).
         point_batch: ``[N]`` int64 frame of each point.
         batch_size: B.
+        point_mask: ``[N]`` bool, the rows that are points in the static-shape forward
+            (:class:`~pillar_od.task.base.HeadInputs`); None: all.
     """
 
     cls_logits: torch.Tensor
@@ -69,6 +78,7 @@ class PointOutput:
     points: torch.Tensor
     point_batch: torch.Tensor
     batch_size: int
+    point_mask: torch.Tensor | None = None
 
 
 def grid_coordinates(xy: torch.Tensor, grid: Grid) -> torch.Tensor:
@@ -112,7 +122,14 @@ class PointHead(nn.Module):
         gathered = pillar_ext.bilinear_gather(features, coords, inputs.point_batch, mode="bilinear", check_index=False)
         local = torch.cat([coords - torch.floor(coords) - 0.5, inputs.points[:, 2:3].float()], dim=1)
         gathered = torch.cat([gathered, local.to(gathered.dtype)], dim=1)
-        return PointOutput(self.cls(gathered), self.reg(gathered), inputs.points, inputs.point_batch, inputs.batch_size)
+        return PointOutput(
+            self.cls(gathered),
+            self.reg(gathered),
+            inputs.points,
+            inputs.point_batch,
+            inputs.batch_size,
+            inputs.point_mask,
+        )
 
 
 @dataclass
@@ -204,6 +221,24 @@ class PointTask(DetectionTask):
                 self.decode_frame(output.cls_logits[mine], output.box_regression[mine], output.points[mine, :2])
             )
         return detections
+
+    def predict_padded(self, output: PointOutput) -> PaddedDetections:
+        """Per frame, the scores of every row that is not one of its points are -1 (below any
+        threshold), so each frame decodes all N rows with static shapes."""
+        k = output.cls_logits.shape[1]
+        decode, classes = self.config.decode, self.config.model.classes
+        scores = torch.sigmoid(output.cls_logits.float())
+        frames = []
+        for b in range(output.batch_size):
+            mine = output.point_batch == b
+            if output.point_mask is not None:
+                mine = mine & output.point_mask
+            values, point, class_index, valid = padded_top_candidates(
+                torch.where(mine[:, None], scores, -1.0).reshape(-1), k, decode
+            )
+            boxes = self.coder.decode(output.box_regression[point], output.points[point, :2].float(), class_index)
+            frames.append(padded_nms_per_class(boxes, values, class_index, valid, classes, decode))
+        return PaddedDetections.stack(frames)
 
     def decode_frame(self, cls_logits: torch.Tensor, box_regression: torch.Tensor, xy: torch.Tensor) -> Detections:
         """Detections of one frame from its points' ``cls_logits [N, K]``, ``box_regression

@@ -173,6 +173,78 @@ def test_public_functions():
     )
 
 
+def padded_kernel_nms(boxes, scores, threshold, iou_type, labels=None, max_output=None):
+    limit = -1 if max_output is None else max_output
+    return torch.ops.pillar_ext.nms_rotated_padded(boxes, scores, labels, threshold, iou_type, limit)
+
+
+def padded_reference_nms(boxes, scores, threshold, iou_type, labels=None, max_output=None):
+    return nms_rotated_reference(boxes, scores, threshold, iou_type, labels, max_output, padded=True)
+
+
+PADDED_IMPLEMENTATIONS = [
+    pytest.param(padded_kernel_nms, id="kernel", marks=requires_compiled),
+    pytest.param(padded_reference_nms, id="reference"),
+]
+
+
+@pytest.mark.parametrize("impl", PADDED_IMPLEMENTATIONS)
+@pytest.mark.parametrize("iou_type", IOU_TYPES)
+@pytest.mark.parametrize("with_labels", [False, True])
+@pytest.mark.parametrize("max_output", [None, 0, 1, 7, 10_000])
+def test_padded_is_the_kept_indices_then_minus_one(impl, iou_type, with_labels, max_output):
+    boxes, scores, labels = scene(14, objects=8, per_object=9)
+    labels = labels if with_labels else None
+    iou = exact_iou(boxes, boxes, iou_type)
+    threshold = clear_threshold(iou, 0.3)
+    want = greedy_nms(iou, scores, threshold, labels)[: max_output if max_output is not None else None]
+    got = impl(boxes, scores, threshold, iou_type, labels, max_output)
+    assert got.dtype == torch.int64 and got.shape == (len(boxes),)
+    assert got[: len(want)].tolist() == want
+    assert (got[len(want) :] == -1).all()
+
+
+@pytest.mark.parametrize("impl", PADDED_IMPLEMENTATIONS)
+def test_padded_edges_no_boxes_one_box_all_suppressed(impl):
+    boxes, scores, _ = scene(15, objects=1, per_object=1)
+    assert impl(boxes[:0], scores[:0], 0.5, "3d").shape == (0,)
+    assert impl(boxes, scores, 0.5, "3d").tolist() == [0]
+    same = boxes.expand(5, 7).contiguous()
+    assert impl(same, torch.linspace(0.1, 0.5, 5), 0.5, "bev").tolist() == [4, -1, -1, -1, -1]
+
+
+def test_padded_public_functions():
+    boxes, scores, labels = scene(16, objects=6, per_object=6)
+    keep = pillar_ext.batched_nms_rotated(boxes, scores, labels, 0.4, max_output=9)
+    padded = pillar_ext.batched_nms_rotated(boxes, scores, labels, 0.4, max_output=9, padded=True)
+    assert padded.shape == (len(boxes),) and torch.equal(padded[: len(keep)], keep)
+    assert (padded[len(keep) :] == -1).all()
+    single = pillar_ext.nms_rotated(boxes, scores, 0.4, "bev", padded=True)
+    assert single.tolist() == padded_reference_nms(boxes, scores, 0.4, "bev").tolist()
+
+
+@requires_compiled
+@pytest.mark.parametrize("with_labels", [False, True])
+def test_padded_opcheck(with_labels):
+    boxes, scores, labels = scene(17, objects=4, per_object=5)
+    args = (boxes, scores, labels if with_labels else None, 0.3, "3d", -1)
+    torch.library.opcheck(torch.ops.pillar_ext.nms_rotated_padded.default, args)
+
+
+@requires_compiled
+def test_padded_torch_compile_fullgraph_has_static_shapes():
+    boxes, scores, labels = scene(18, objects=5, per_object=6)
+
+    @torch.compile(fullgraph=True, dynamic=False)
+    def detect(b, s, l):
+        keep = pillar_ext.batched_nms_rotated(b, s, l, 0.4, padded=True)
+        return keep, keep.shape[0]
+
+    keep, n = detect(boxes, scores, labels)
+    assert n == len(boxes)
+    assert torch.equal(keep, pillar_ext.batched_nms_rotated(boxes, scores, labels, 0.4, padded=True))
+
+
 @requires_compiled
 @pytest.mark.parametrize("iou_type", IOU_TYPES)
 def test_kernel_matches_reference_on_random_scenes(iou_type):
@@ -281,6 +353,28 @@ def test_cuda_matches_cpu_kernel_exactly(iou_type, with_labels, dtype):
             )
             assert cuda.device.type == "cuda" and cuda.dtype == torch.int64
             assert torch.equal(cuda.cpu(), cpu), (n, threshold)
+            for limit in (None, 0, 50):
+                args = (threshold, iou_type, None if labels is None else labels[:n], limit)
+                cpu_padded = padded_kernel_nms(boxes[:n], scores[:n], *args)
+                cuda_args = (threshold, iou_type, None if labels is None else labels[:n].cuda(), limit)
+                cuda_padded = padded_kernel_nms(boxes[:n].cuda(), scores[:n].cuda(), *cuda_args)
+                assert torch.equal(cuda_padded.cpu(), cpu_padded), (n, threshold, limit)
+
+
+@pytest.mark.cuda
+def test_cuda_padded_nms_runs_inside_a_cuda_graph():
+    """No host synchronisation: the op can be captured, and the replay follows new inputs."""
+    boxes, scores, labels = clustered_detections(60, 10, gen(22), extent=40.0)
+    b, s, l = boxes.cuda(), scores.cuda(), labels.cuda()
+    pillar_ext.batched_nms_rotated(b, s, l, 0.5, padded=True)  # warm-up outside the capture
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        keep = pillar_ext.batched_nms_rotated(b, s, l, 0.5, padded=True)
+    for seed in range(3):
+        fresh = torch.rand(len(scores), generator=gen(30 + seed))
+        s.copy_(fresh)
+        graph.replay()
+        assert torch.equal(keep.cpu(), pillar_ext.batched_nms_rotated(boxes, fresh, labels, 0.5, padded=True))
 
 
 @pytest.mark.cuda
@@ -297,5 +391,6 @@ def test_cuda_public_functions_and_edges():
     equal = torch.full_like(s, 0.5)
     assert torch.equal(pillar_ext.nms_rotated(b, equal, 0.5).cpu(), pillar_ext.nms_rotated(boxes, equal.cpu(), 0.5))
     torch.library.opcheck(torch.ops.pillar_ext.nms_rotated.default, (b[:50], s[:50], l[:50], 0.3, "3d", -1))
+    torch.library.opcheck(torch.ops.pillar_ext.nms_rotated_padded.default, (b[:50], s[:50], l[:50], 0.3, "3d", -1))
     with pytest.raises(RuntimeError, match="at most"):
         pillar_ext.nms_rotated(torch.zeros(360449, 7, device="cuda"), torch.zeros(360449, device="cuda"), 0.5)
