@@ -6,7 +6,9 @@ Six ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fake 
 - :func:`scatter_max`: point -> pillar pooling by maximum (with argmax).
 - :func:`bilinear_gather`: pillar -> point sampling (bilinear or nearest).
 - :func:`box_iou_bev`, :func:`box_iou_3d`: rotated-box IoU.
-- :func:`nms_rotated`, :func:`batched_nms_rotated`: greedy rotated NMS.
+- :func:`nms_rotated`, :func:`batched_nms_rotated`: greedy rotated NMS (``padded=True``:
+  a static ``[N]`` result, -1 after the kept indices, with no host read-back; its own
+  schema op, ``nms_rotated_padded``).
 - :func:`points_in_boxes`: which box contains each point.
 - :func:`pillar_statistics`: per point, the count, mean and covariance of its pillar
   (point decoration).
