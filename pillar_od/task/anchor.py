@@ -57,6 +57,7 @@ from .box_coder import BoxCoder, Reference
 from .decode import (
     Detections,
     PaddedDetections,
+    PaddedFrame,
     nms_per_class,
     padded_nms_per_class,
     padded_top_candidates,
@@ -306,7 +307,9 @@ class AnchorTask(DetectionTask):
         logits, reg = self._flat(output)
         return [self.decode_frame(logits[b], reg[b], anchors, padded) for b in range(logits.shape[0])]
 
-    def decode_frame(self, logits: torch.Tensor, reg: torch.Tensor, anchors: torch.Tensor, padded: bool = False):
+    def decode_frame(
+        self, logits: torch.Tensor, reg: torch.Tensor, anchors: torch.Tensor, padded: bool = False
+    ) -> Detections | PaddedFrame:
         """Detections of one frame from ``logits [N_a]`` and residuals ``reg [N_a, R]`` of
         ``anchors [N_a, 7]``; with ``padded`` the fixed-shape ``(boxes, scores, labels,
         count)`` of :func:`~pillar_od.task.decode.padded_nms_per_class`."""

@@ -62,6 +62,10 @@ class Detections:
         )
 
 
+#: One frame of padded detections: ``(boxes [M, 7], scores [M], labels [M], count [])``.
+PaddedFrame = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
 @dataclass
 class PaddedDetections:
     """The detections of a batch in fixed-size tensors, best first per frame: row ``d`` of
@@ -80,7 +84,7 @@ class PaddedDetections:
     count: torch.Tensor
 
     @staticmethod
-    def stack(frames: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]) -> PaddedDetections:
+    def stack(frames: list[PaddedFrame]) -> PaddedDetections:
         """From one ``(boxes [M, 7], scores [M], labels [M], count [])`` per frame."""
         boxes, scores, labels, count = (torch.stack(column) for column in zip(*frames))
         return PaddedDetections(boxes, scores, labels, count)
@@ -131,7 +135,7 @@ def padded_nms_per_class(
     valid: torch.Tensor,
     classes: tuple[ClassConfig, ...],
     config: DecodeConfig,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> PaddedFrame:
     """:func:`nms_per_class` with static shapes and no host read-back, for the candidates of
     :func:`padded_top_candidates` (``boxes [T, 7]``, ``scores [T]`` best first,
     ``class_index [T]``, ``valid [T]``). Returns ``(boxes [M, 7], scores [M], labels [M],
@@ -157,10 +161,11 @@ def padded_nms_per_class(
         mine &= torch.cumsum(mine, 0) <= config.max_boxes  # nms_per_class's max_output
         slot = torch.where(mine, position, t)
         kept[slot] = True
-        if fusion:
-            assert config.box_fusion_iou is not None
+        if config.box_fusion_iou is not None:
             members = valid & (class_index == i)
-            fused = padded_fuse_boxes(fused, boxes, scores, members, position, mine, config)
+            fused = padded_fuse_boxes(
+                fused, boxes, scores, members, position, mine, config.box_fusion_iou, config.max_boxes
+            )
     kept = kept[:t]
     m = min(config.max_boxes, t)
     ranked = torch.where(kept, scores, -1.0)
@@ -184,7 +189,8 @@ def padded_fuse_boxes(
     members: torch.Tensor,
     position: torch.Tensor,
     mine: torch.Tensor,
-    config: DecodeConfig,
+    iou_threshold: float,
+    max_boxes: int,
 ) -> torch.Tensor:
     """:func:`fuse_boxes` of one class with static shapes; returns ``out [T + 1, 7]`` (the
     boxes so far, row T a sink) with the class's kept boxes replaced by their fused boxes.
@@ -193,16 +199,17 @@ def padded_fuse_boxes(
         candidates: ``[T, 7]`` every candidate; ``scores [T]``.
         members: ``[T]`` bool, the candidates of the class that count (valid).
         position: ``[T]`` candidate index of each NMS output slot, in NMS order.
-        mine: ``[T]`` bool, the slots that are the class's kept boxes (at most max_boxes).
+        mine: ``[T]`` bool, the slots that are the class's kept boxes (at most ``max_boxes``).
+        iou_threshold: ``decode.box_fusion_iou``.
     """
-    t, m = candidates.shape[0], config.max_boxes
+    t, m = candidates.shape[0], max_boxes
     # The kept boxes compacted into m rows in NMS order (row m: a sink for the other slots).
     row = torch.where(mine, torch.cumsum(mine, 0) - 1, m)
     anchor_index = torch.zeros(m + 1, dtype=torch.int64, device=candidates.device).index_put_((row,), position)[:m]
     anchor_ok = torch.zeros(m + 1, dtype=torch.bool, device=candidates.device).index_put_((row,), mine)[:m]
     anchor = candidates[anchor_index]
     iou = pillar_ext.box_iou_bev(anchor, candidates)
-    close = (iou >= config.box_fusion_iou) & anchor_ok[:, None] & members[None, :]  # [m, T]
+    close = (iou >= iou_threshold) & anchor_ok[:, None] & members[None, :]  # [m, T]
     slot = torch.where(anchor_ok, anchor_index, t)
     # The first (best) kept box overlapping each candidate; entry T: a sink.
     owner = torch.cat([close.to(torch.uint8).argmax(dim=0), close.new_zeros(1, dtype=torch.int64)])

@@ -43,6 +43,7 @@ from .box_coder import BoxCoder
 from .decode import (
     Detections,
     PaddedDetections,
+    PaddedFrame,
     nms_per_class,
     padded_nms_per_class,
     padded_top_candidates,
@@ -463,7 +464,7 @@ class PillarTask(DetectionTask):
         z_top: torch.Tensor | None = None,
         iou_logits: torch.Tensor | None = None,
         padded: bool = False,
-    ):
+    ) -> Detections | PaddedFrame:
         """Detections of one frame from ``cls_logits [K, H, W]``, ``box_regression [R, H, W]``,
         the output cell ``centers [H * W, 2]`` (metres), for a points z reference the cells'
         highest returns ``z_top [H * W]``, and with the IoU branch its ``iou_logits [1, H,
