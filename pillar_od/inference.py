@@ -124,15 +124,23 @@ class StaticFrames:
     def _capture(self) -> None:
         # Warm-up runs on a side stream first (lazy initialisations, the constants cached per
         # device, cuBLAS workspaces), as torch.cuda.graphs asks; then one captured run.
-        current = torch.cuda.current_stream(self.points.device)
-        side = torch.cuda.Stream(self.points.device)
+        # Autocast's cache of cast weights is off meanwhile: a capture that read a cached cast
+        # would not record the cast, and the replay would read the cache's memory after the
+        # caller's autocast region freed it. With the cache off the casts are in the graph.
+        device = self.points.device
+        enabled = torch.is_autocast_enabled(device.type)
+        autocast = torch.autocast(
+            device.type, dtype=torch.get_autocast_dtype(device.type), enabled=enabled, cache_enabled=False
+        )
+        current = torch.cuda.current_stream(device)
+        side = torch.cuda.Stream(device)
         side.wait_stream(current)
-        with torch.cuda.stream(side):
+        with torch.cuda.stream(side), autocast:
             for _ in range(2):
                 self._frame()
         current.wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
+        with torch.cuda.graph(self.graph), autocast:
             self.output = self._frame()
 
     @torch.no_grad()

@@ -60,9 +60,9 @@ def detections_both_ways(cfg, fusion: bool = False):
     return default, padded
 
 
-def assert_same_boxes(want, got, atol: float = 1e-4):
+def assert_same_boxes(want, got, atol: float = 1e-4, score_atol: float = 1e-5):
     """The same detections, one to one: equal labels, boxes within ``atol`` (metres,
-    radians) plus 1e-5 relative and scores within 1e-5. Padding rows change how the MLPs' matrix kernels block
+    radians) plus 1e-5 relative and scores within ``score_atol``. Padding rows change how the MLPs' matrix kernels block
     the rows, so scores may differ in the last bits, and two boxes whose scores differ by
     less than that may swap places; anything else fails."""
     assert len(got) == len(want) > 0
@@ -71,12 +71,12 @@ def assert_same_boxes(want, got, atol: float = 1e-4):
         near = (
             free
             & (got.labels == want.labels[i])
-            & ((got.scores - want.scores[i]).abs() <= 1e-5)
+            & ((got.scores - want.scores[i]).abs() <= score_atol)
             & ((got.boxes - want.boxes[i]).abs() <= atol + 1e-5 * want.boxes[i].abs()).all(dim=1)
         )
         assert near.any(), f"detection {i} of {len(want)} ({want.boxes[i].tolist()}, {want.scores[i]:.6f}) is missing"
         free[torch.nonzero(near)[0, 0]] = False
-    torch.testing.assert_close(got.scores, want.scores, rtol=1e-5, atol=1e-5)  # best first, both
+    torch.testing.assert_close(got.scores, want.scores, rtol=0.0, atol=score_atol)  # best first, both
 
 
 def assert_same_detections(default, padded):
@@ -247,6 +247,23 @@ def test_cuda_graph_replays_the_default_detections(head):
         # CUDA sums pillar statistics with atomics: equal to rounding.
         assert_same_boxes(default.detect_batch([prepared])[0].to("cpu"), graph.detect_batch([prepared])[0].to("cpu"))
     assert graph._static[(1, None)].graph is not None
-    with torch.autocast("cuda", dtype=torch.bfloat16):
-        boxes, _, _ = graph.detect(clouds[0])
-    assert len(boxes) > 0 and (1, torch.bfloat16) in graph._static
+
+
+@pytest.mark.cuda
+def test_cuda_graph_under_autocast_replays_after_the_autocast_region_closed():
+    """bf16: the graph's casts of the weights are captured (autocast's cache is off during
+    the capture), so replays in later autocast regions equal the uncaptured static path."""
+    cfg = tiny_config(None, ["decode.score_threshold=0.0"])
+    model = distinct_scores(eval_model(cfg))
+    clouds = [make_frame(i, num_pedestrians=1).points.cuda() for i in range(2)]
+    plain = Detector(model, cfg, "cuda", capacity=20_000)
+    graph = Detector(model, cfg, "cuda", capacity=20_000, cuda_graph=True)
+    for cloud in [clouds[0], clouds[1], clouds[0]]:
+        prepared = plain.prepare_points(cloud)
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            want = plain.detect_batch([prepared])[0].to("cpu")
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            got = graph.detect_batch([prepared])[0].to("cpu")
+        # bf16 rounding follows the float32 statistics' atomics: close, not equal.
+        assert_same_boxes(want, got, atol=2e-2, score_atol=2e-3)
+    assert (1, torch.bfloat16) in graph._static and graph._static[(1, torch.bfloat16)].graph is not None
