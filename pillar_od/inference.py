@@ -27,8 +27,10 @@ into buffers of ``capacity`` rows and the network runs with a point mask
 (:meth:`DetectionTask.predict_padded`): no shape depends on the data and nothing is read
 back to the host until the detections are unpadded. With ``cuda_graph=True`` (CUDA only)
 that whole frame, network, decoding and NMS, is captured once per batch size (and autocast
-dtype) as a CUDA graph and replayed: one launch instead of hundreds of small kernels. The
-detections are those of the default path (to float rounding in the MLPs, whose kernels
+dtype) as a CUDA graph and replayed: one launch instead of hundreds of small kernels;
+``compile_frame=True`` first compiles the frame as one graph (``torch.compile(fullgraph=True)``
+through the ops' fake kernels), fusing the element-wise chains (decoration, norms,
+activations) into fewer kernels. The detections are those of the default path (to float rounding in the MLPs, whose kernels
 block by row count). A batch with more points than ``capacity`` runs the default path, with
 a warning.
 """
@@ -91,7 +93,7 @@ class StaticFrames:
     of ``capacity`` rows, the masked forward and the padded decoding, optionally captured as
     a CUDA graph (see the module docstring).
 
-    ``StaticFrames(model, task, capacity, width, batch_size, device, cuda_graph)(clouds)``
+    ``StaticFrames(model, task, capacity, width, batch_size, device, cuda_graph, compile_frame)(clouds)``
     takes ``batch_size`` prepared clouds ``[N_i, width]`` on ``device`` (``sum N_i <=
     capacity``) and returns their :class:`~pillar_od.task.decode.PaddedDetections`, which
     the next call overwrites when a graph runs (copy or unpad them first)."""
@@ -105,6 +107,7 @@ class StaticFrames:
         batch_size: int,
         device: torch.device,
         cuda_graph: bool = False,
+        compile_frame: bool = False,
     ):
         self.model, self.task, self.capacity, self.batch_size = model, task, capacity, batch_size
         self.points = torch.zeros((capacity, width), device=device)
@@ -112,6 +115,8 @@ class StaticFrames:
         self.count = torch.zeros((), dtype=torch.int64, device=device)
         self.rows = torch.arange(capacity, device=device)
         self.cuda_graph = cuda_graph
+        # One graph for the whole frame (static shapes: no recompilation across frames).
+        self._run = torch.compile(self._frame, fullgraph=True, dynamic=False) if compile_frame else self._frame
         self.graph: torch.cuda.CUDAGraph | None = None
         self.output: PaddedDetections | None = None
 
@@ -137,11 +142,11 @@ class StaticFrames:
         side.wait_stream(current)
         with torch.cuda.stream(side), autocast:
             for _ in range(2):
-                self._frame()
+                self._run()
         current.wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph), autocast:
-            self.output = self._frame()
+            self.output = self._run()
 
     @torch.no_grad()
     def __call__(self, clouds: list[torch.Tensor]) -> PaddedDetections:
@@ -157,7 +162,7 @@ class StaticFrames:
             start += n
         self.count.fill_(start)
         if not self.cuda_graph:
-            return self._frame()
+            return self._run()
         if self.graph is None:
             self._capture()
         assert self.graph is not None and self.output is not None
@@ -187,6 +192,7 @@ class Detector:
         point_chunk: int | None = POINT_CHUNK,
         capacity: int | None = None,
         cuda_graph: bool = False,
+        compile_frame: bool = False,
     ):
         """``point_chunk``: clouds with more kept points than this run the network's
         point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
@@ -194,11 +200,16 @@ class Detector:
 
         ``capacity``: run batches of up to this many kept points on the static-shape frame
         path (module docstring); ``cuda_graph``: replay that path as a CUDA graph (needs a
-        capacity and a CUDA device)."""
+        capacity and a CUDA device); ``compile_frame``: compile that path with
+        ``torch.compile(fullgraph=True)`` (needs a capacity; the first call per batch size
+        compiles, which takes tens of seconds)."""
         self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.capacity = check_capacity(capacity, cuda_graph, self.device)
         self.cuda_graph = cuda_graph
+        if compile_frame and capacity is None:
+            raise ValueError("compile_frame=True needs a capacity (the compiled frame's fixed number of point rows)")
+        self.compile_frame = compile_frame
         self.config = config
         self.task = build_task(config)
         self.model = model.to(self.device).eval()
@@ -216,6 +227,7 @@ class Detector:
         point_chunk: int | None = POINT_CHUNK,
         capacity: int | None = None,
         cuda_graph: bool = False,
+        compile_frame: bool = False,
     ) -> Detector:
         """Loads a training checkpoint (``tools/train.py``); ``device`` defaults to CUDA when
         available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file. The
@@ -227,7 +239,7 @@ class Detector:
         model.load_state_dict(weights)
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        return cls(model, config, device, point_chunk, capacity, cuda_graph)
+        return cls(model, config, device, point_chunk, capacity, cuda_graph, compile_frame)
 
     @torch.no_grad()
     def detect_batch(self, clouds: list[torch.Tensor]) -> list[Detections]:
@@ -261,7 +273,14 @@ class Detector:
             assert self.capacity is not None
             width = 3 + self.config.model.point_features
             self._static[key] = StaticFrames(
-                self.model, self.task, self.capacity, width, batch_size, self.device, self.cuda_graph
+                self.model,
+                self.task,
+                self.capacity,
+                width,
+                batch_size,
+                self.device,
+                self.cuda_graph,
+                self.compile_frame,
             )
         return self._static[key]
 

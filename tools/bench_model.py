@@ -13,7 +13,8 @@ that repeated runs do not measure the cache. For every preset:
   the dense networks: view CNNs, backbone, heads), ``static`` (the static-shape path of
   ``Detector(capacity=...)``: masked forward, padded decoding, no host synchronisation
   until the detections are unpadded) and, on CUDA, ``graph`` (that path replayed as one
-  CUDA graph): median latency (CUDA events on the GPU), frames per second, peak memory;
+  CUDA graph) and ``cgraph`` (the path compiled as one ``torch.compile`` graph, then
+  replayed as a CUDA graph): median latency (CUDA events on the GPU), frames per second, peak memory;
 - time per stage in eager float32 and bf16 (decoration, point MLPs, scatter, view CNNs,
   gather, backbone, heads, decoding with NMS).
 - one training step (forward, targets, loss, backward, Adam) at ``--train-batch`` frames in
@@ -104,11 +105,11 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     flops = counter.get_total_flops()
     result["gflops_per_frame"] = flops / 1e9
 
-    def static(dtype, cuda_graph: bool):
+    def static(dtype, cuda_graph: bool, compile_frame: bool = False):
         # One runner per dtype: a CUDA graph bakes the autocast dtype in.
         capacity = max(points.shape[0] for points, _ in inputs)
         width = 3 + m.point_features
-        runner = StaticFrames(model, task, capacity, width, 1, device, cuda_graph=cuda_graph)
+        runner = StaticFrames(model, task, capacity, width, 1, device, cuda_graph, compile_frame)
 
         def run(k):
             with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
@@ -125,6 +126,8 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
         variants.append(("static", lambda dtype: static(dtype, cuda_graph=False)))
         if device.type == "cuda":
             variants.append(("graph", lambda dtype: static(dtype, cuda_graph=True)))
+            if args.compile:
+                variants.append(("cgraph", lambda dtype: static(dtype, cuda_graph=True, compile_frame=True)))
     for path, make_run in variants:
         for dtype_name in args.dtypes:
             dtype = DTYPES[dtype_name]

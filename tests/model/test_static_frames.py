@@ -221,6 +221,7 @@ def test_detector_over_capacity_runs_the_default_path_with_a_warning():
         ({"capacity": 2.5}, "capacity must be a positive int"),
         ({"cuda_graph": True}, "needs a capacity"),
         ({"capacity": 100, "cuda_graph": True}, "needs a CUDA device"),
+        ({"compile_frame": True}, "compile_frame=True needs a capacity"),
     ],
 )
 def test_bad_static_path_arguments_are_clear_errors(kwargs, message):
@@ -267,3 +268,18 @@ def test_cuda_graph_under_autocast_replays_after_the_autocast_region_closed():
         # bf16 rounding follows the float32 statistics' atomics: close, not equal.
         assert_same_boxes(want, got, atol=2e-2, score_atol=2e-3)
     assert (1, torch.bfloat16) in graph._static and graph._static[(1, torch.bfloat16)].graph is not None
+
+
+@pytest.mark.cuda
+def test_cuda_compiled_frame_in_a_graph_gives_the_default_detections():
+    """torch.compile(fullgraph=True) of the whole static frame (through the ops' fake
+    kernels), captured as a CUDA graph: no graph break, and the default path's boxes."""
+    cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.box_fusion_iou=0.5"])
+    model = distinct_scores(eval_model(cfg))
+    default = Detector(model, cfg, "cuda")
+    compiled = Detector(model, cfg, "cuda", capacity=20_000, cuda_graph=True, compile_frame=True)
+    for seed in range(2):
+        prepared = default.prepare_points(make_frame(seed, num_pedestrians=1).points.cuda())
+        want = default.detect_batch([prepared])[0].to("cpu")
+        # Fused element-wise kernels round differently from the eager ones.
+        assert_same_boxes(want, compiled.detect_batch([prepared])[0].to("cpu"), atol=1e-3, score_atol=1e-4)
