@@ -128,6 +128,7 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
             variants.append(("graph", lambda dtype: static(dtype, cuda_graph=True)))
             if args.compile:
                 variants.append(("cgraph", lambda dtype: static(dtype, cuda_graph=True, compile_frame=True)))
+    variants = [(path, make_run) for path, make_run in variants if args.paths is None or path in args.paths]
     for path, make_run in variants:
         for dtype_name in args.dtypes:
             dtype = DTYPES[dtype_name]
@@ -243,6 +244,12 @@ def main(argv=None) -> int:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="also time the static-shape frame path (and its CUDA graph on CUDA)",
+    )
+    parser.add_argument(
+        "--paths",
+        nargs="+",
+        choices=["eager", "compiled", "static", "graph", "cgraph"],
+        help="frame paths to time (default: every one this device and --compile/--static allow)",
     )
     parser.add_argument("--frames", type=int, default=3, help="distinct input frames to rotate among")
     parser.add_argument("--iters", type=int, default=30, help="timed repetitions")
