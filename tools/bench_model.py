@@ -151,6 +151,8 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
                     "x_floor": ms / floor_ms,
                 }
             )
+            # As measured, so that a job stopped by its time limit still shows what ran.
+            print(f"  measured {preset} {path} {dtype_name}: {ms:.2f} ms", flush=True)
 
     for dtype_name in args.dtypes:
         dtype = DTYPES[dtype_name]
