@@ -158,14 +158,7 @@ class PillarOD(nn.Module):
             else:
                 keep = point_mask & self.in_range(points)
             xyz = points[:, :3]
-            projections = [_only(view.project(xyz), keep) for view in self.views]
-            bev = _only(self.bev.project(xyz), keep)
-            named = {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
-            if keep is not None:
-                # The decoration projects the views it lacks itself: hand it masked ones.
-                named.update(
-                    {v.name: _only(v.project(xyz), keep) for v in self.decoration.views if v.name not in named}
-                )
+            projections, bev, named = self._project(xyz, keep)
             decorated = self.decoration(points, point_batch, batch_size, named)
 
         with timer.section("point_mlps"):
@@ -180,15 +173,10 @@ class PillarOD(nn.Module):
             with timer.section("view_cnns"):
                 features = self.view_nets[view.name](canvas)
             with timer.section("gather"):
-                gathered.append(
-                    gather_from_canvas(
-                        features, projection.gather_coords, point_batch, projection.valid, self.config.interpolation
-                    )
-                )
+                gathered.append(self._gather(features, projection, point_batch))
 
         with timer.section("point_mlps"):
-            pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
-            fused = self.fusion(torch.cat(gathered + [pointwise], dim=1))
+            fused = self._fuse(decorated, x, gathered)
         with timer.section("scatter"):
             canvas = scatter_to_canvas(
                 fused, bev.pillar_index(point_batch, self.bev.grid), batch_size, self.bev.grid, cl
@@ -197,6 +185,32 @@ class PillarOD(nn.Module):
             features = self.backbone(canvas)
         with timer.section("heads"):
             return self.heads(features, HeadInputs(self.output_grid, xyz, point_batch, batch_size, keep))
+
+    def _project(
+        self, xyz: torch.Tensor, keep: torch.Tensor | None = None
+    ) -> tuple[list[Projection], Projection, dict[str, Projection]]:
+        """Points ``xyz [N, 3]`` in every view: ``(the views' projections, the backbone
+        canvas's, the projections by name for the decoration)``; with ``keep [N]`` (bool,
+        the static-shape forward) the other points are off every grid."""
+        projections = [_only(view.project(xyz), keep) for view in self.views]
+        bev = _only(self.bev.project(xyz), keep)
+        named = {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
+        if keep is not None:
+            # The decoration projects the views it lacks itself: hand it masked ones.
+            named.update({v.name: _only(v.project(xyz), keep) for v in self.decoration.views if v.name not in named})
+        return projections, bev, named
+
+    def _gather(self, features: torch.Tensor, projection: Projection, point_batch: torch.Tensor) -> torch.Tensor:
+        """``[N, C]`` one view's CNN output at its points (zero off the grid)."""
+        return gather_from_canvas(
+            features, projection.gather_coords, point_batch, projection.valid, self.config.interpolation
+        )
+
+    def _fuse(self, decorated: torch.Tensor, x: torch.Tensor, gathered: list[torch.Tensor]) -> torch.Tensor:
+        """``[N, fusion_channels]`` the fusion MLP over the gathered view features and the
+        point-wise branch (of the decorated points or the PointNet output ``x``)."""
+        pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
+        return self.fusion(torch.cat(gathered + [pointwise], dim=1))
 
     def _check_point_mask(self, point_mask: torch.Tensor, points: torch.Tensor, chunk: int | None) -> None:
         if point_mask.shape != (points.shape[0],) or point_mask.dtype != torch.bool:
@@ -253,10 +267,7 @@ class PillarOD(nn.Module):
             """One chunk's frames, view projections, BEV projection, decoration and PointNet output."""
             with timer.section("decoration"), torch.autocast(device, enabled=False):
                 rows, rows_batch = points[start : start + chunk], point_batch[start : start + chunk]
-                xyz = rows[:, :3]
-                projections = [view.project(xyz) for view in self.views]
-                bev = self.bev.project(xyz)
-                named = {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
+                projections, bev, named = self._project(rows[:, :3])
                 decorated = self.decoration(rows, rows_batch, batch_size, named, tables=tables)
             with timer.section("point_mlps"):
                 return rows_batch, projections, bev, decorated, self.pointnet(decorated)
@@ -280,14 +291,11 @@ class PillarOD(nn.Module):
             rows_batch, projections, bev, decorated, x = point_features(start)
             with timer.section("gather"):
                 gathered = [
-                    gather_from_canvas(
-                        features, projection.gather_coords, rows_batch, projection.valid, self.config.interpolation
-                    )
+                    self._gather(features, projection, rows_batch)
                     for projection, features in zip(projections, view_features)
                 ]
             with timer.section("point_mlps"):
-                pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
-                fused = self.fusion(torch.cat(gathered + [pointwise], dim=1))
+                fused = self._fuse(decorated, x, gathered)
             with timer.section("scatter"):
                 bev_canvas.add(fused, bev.pillar_index(rows_batch, self.bev.grid))
         del view_features
