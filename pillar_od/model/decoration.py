@@ -49,7 +49,7 @@ import pillar_ext
 from pillar_ext.ops import pillar_statistics as stats_columns
 
 from ..config import DecorationConfig, ModelConfig
-from ..devices import constant_like
+from ..devices import constant_like, device_constant
 from .views import BevView, CylindricalView, Projection, build_view
 
 # Columns of pillar_statistics' [N, 13] output that each layout keeps, in its order.
@@ -117,16 +117,12 @@ class PointDecoration:
         self._bev_z_middle = 0.5 * sum(config.grid.z_range)
         self._cyv_range_middle = 0.5 * math.hypot(max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))
         self._compact_columns = _compact_columns(self.config)
-        self._column_index: dict[tuple[str, torch.device], torch.Tensor] = {}
 
-    def _select(self, stats: torch.Tensor, columns: list[int], key: str) -> torch.Tensor:
+    @staticmethod
+    def _select(stats: torch.Tensor, columns: list[int]) -> torch.Tensor:
         """``stats[:, columns]`` with the index tensor made once per device (indexing with a
         Python list would copy it to the device on every call)."""
-        index = self._column_index.get((key, stats.device))
-        if index is None:
-            index = torch.tensor(columns, dtype=torch.int64, device=stats.device)
-            self._column_index[(key, stats.device)] = index
-        return stats.index_select(1, index)
+        return stats.index_select(1, device_constant(columns, torch.int64, stats.device))
 
     def __call__(
         self,
@@ -207,11 +203,7 @@ class PointDecoration:
             stats[:, count] = torch.log1p(stats[:, count])
             # Today's full set is the contiguous columns 0..9: a view, no copy.
             contiguous = columns == list(range(columns[0], columns[0] + len(columns)))
-            out.append(
-                stats[:, columns[0] : columns[0] + len(columns)]
-                if contiguous
-                else self._select(stats, columns, "compact")
-            )
+            out.append(stats[:, columns[0] : columns[0] + len(columns)] if contiguous else self._select(stats, columns))
         return out
 
     def _release_frame(self, view, xyz) -> torch.Tensor:
@@ -239,7 +231,7 @@ class PointDecoration:
             out.append(frame)
         out.append(torch.cat([grid_offset, third], dim=1) * valid)
         stats = self._statistics(frame, view, point_batch, batch_size, projection, log_count=False, table=table)
-        out.append(self._select(stats, _RELEASE_COLUMNS, "release"))
+        out.append(self._select(stats, _RELEASE_COLUMNS))
         return out
 
 
