@@ -230,6 +230,21 @@ def test_bad_static_path_arguments_are_clear_errors(kwargs, message):
         Detector(eval_model(cfg), cfg, "cpu", **kwargs)
 
 
+def test_compiled_static_frame_is_one_graph_with_the_default_detections():
+    """torch.compile(fullgraph=True) of the whole static frame (masked forward, padded
+    decoding, our ops through their fake kernels): a graph break would raise. About a
+    minute of compilation on the CPU; the second frame reuses the graph."""
+    cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.box_fusion_iou=0.5"])
+    model = distinct_scores(eval_model(cfg))
+    default = Detector(model, cfg, "cpu")
+    compiled = Detector(model, cfg, "cpu", capacity=20_000, compile_frame=True)
+    for seed in range(2):
+        prepared = default.prepare_points(make_frame(seed, num_pedestrians=1).points)
+        want = default.detect_batch([prepared])[0]
+        # Fused element-wise kernels round differently from the eager ones.
+        assert_same_boxes(want, compiled.detect_batch([prepared])[0], atol=1e-3, score_atol=1e-4)
+
+
 # --- CUDA ----------------------------------------------------------------------------------
 
 
