@@ -142,10 +142,14 @@ def padded_nms_per_class(
     count [])``, ``M = min(max_boxes, T)``, the first ``count`` rows real.
 
     The same boxes as :func:`nms_per_class` on the valid rows: each class's NMS runs over all
-    T candidates with the classes as labels (so other classes never suppress), and the
-    invalid rows score below every valid one, so they come last in the greedy pass and can
-    suppress nothing that counts. Equal scores are ordered as :func:`nms_per_class` orders
-    them: class first, then candidate order.
+    T candidates with the scores of the other rows (other classes, invalid) set to -1, below
+    every real score, so the greedy pass visits the class's own rows first, in the order
+    :func:`nms_per_class` visits them, and the other rows can suppress none of them. It
+    stops at ``max_boxes`` kept rows like :func:`nms_per_class`; when the class has fewer,
+    the pass goes on into the other rows, whose slots are then dropped. That bound keeps the
+    CPU kernel's lazy pass at ``max_boxes x T`` pair tests even when few candidates are
+    valid. Equal scores are ordered as :func:`nms_per_class` orders them: class first, then
+    candidate order.
     """
     t = boxes.shape[0]
     fusion = config.box_fusion_iou is not None
@@ -153,16 +157,21 @@ def padded_nms_per_class(
     fused = torch.cat([boxes, boxes.new_zeros((1, 7))]) if fusion else boxes
     for i, c in enumerate(classes):
         assert c.nms_iou is not None  # ClassConfig fills it
-        order = pillar_ext.batched_nms_rotated(
-            boxes, scores, class_index, c.nms_iou, iou_type=config.nms_iou_type, padded=True
+        members = valid & (class_index == i)
+        # Scores in [0, 1]: -1 sends every other row behind the class's own.
+        order = pillar_ext.nms_rotated(
+            boxes,
+            torch.where(members, scores, -1.0),
+            c.nms_iou,
+            iou_type=config.nms_iou_type,
+            max_output=config.max_boxes,
+            padded=True,
         )
         position = order.clamp(min=0)
-        mine = (order >= 0) & (class_index[position] == i) & valid[position]
-        mine &= torch.cumsum(mine, 0) <= config.max_boxes  # nms_per_class's max_output
+        mine = (order >= 0) & members[position]
         slot = torch.where(mine, position, t)
         kept[slot] = True
         if config.box_fusion_iou is not None:
-            members = valid & (class_index == i)
             fused = padded_fuse_boxes(
                 fused, boxes, scores, members, position, mine, config.box_fusion_iou, config.max_boxes
             )
