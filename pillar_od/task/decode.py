@@ -227,16 +227,10 @@ def padded_fuse_boxes(
     is_anchor = torch.zeros(t + 1, dtype=torch.bool, device=candidates.device)
     is_anchor[slot] = True
     member = close.any(dim=0) | is_anchor[:t]
+    # Non-members weigh 0 (and their values are zeroed, so that no inf or NaN leaks in).
     weight = torch.where(member, scores.float(), 0.0)
     values = torch.where(member[:, None], candidates.float(), 0.0)
-    total = torch.zeros(m, device=candidates.device).index_add_(0, owner, weight)
-    mean = torch.zeros(m, 6, device=candidates.device).index_add_(0, owner, weight[:, None] * values[:, :6])
-    offset = wrap_angle(values[:, 6] - anchor[owner, 6].float())
-    offset = torch.where(offset.abs() > math.pi / 2, offset - torch.sign(offset) * math.pi, offset)
-    turn = torch.zeros(m, device=candidates.device).index_add_(0, owner, weight * offset)
-    total = total.clamp_min(torch.finfo(torch.float32).tiny)
-    heading = wrap_angle(anchor[:, 6].float() + turn / total)
-    result = torch.cat([mean / total[:, None], heading[:, None]], dim=1).to(out.dtype)
+    result = _weighted_means(anchor, owner, weight, values).to(out.dtype)
     out = out.clone()
     out[slot] = result
     return out
@@ -307,6 +301,16 @@ def fuse_boxes(
     member = close.any(dim=0)
     member[kept] = True
     owner, weight, boxes = owner[member], scores[member].float(), candidates[member].float()
+    return _weighted_means(anchor, owner, weight, boxes).to(candidates.dtype)
+
+
+def _weighted_means(
+    anchor: torch.Tensor, owner: torch.Tensor, weight: torch.Tensor, boxes: torch.Tensor
+) -> torch.Tensor:
+    """``[K, 7]`` float32 the fused box of each of the ``anchor [K, 7]`` kept boxes: the
+    ``weight [M]``-weighted mean of the ``boxes [M, 7]`` it owns (``owner [M]`` in [0, K)),
+    the heading as offsets from the anchor's own modulo pi (see :func:`fuse_boxes`)."""
+    k = anchor.shape[0]
     total = torch.zeros(k, device=boxes.device).index_add_(0, owner, weight)
     mean = torch.zeros(k, 6, device=boxes.device).index_add_(0, owner, weight[:, None] * boxes[:, :6])
     offset = wrap_angle(boxes[:, 6] - anchor[owner, 6].float())
@@ -314,4 +318,4 @@ def fuse_boxes(
     turn = torch.zeros(k, device=boxes.device).index_add_(0, owner, weight * offset)
     total = total.clamp_min(torch.finfo(torch.float32).tiny)
     heading = wrap_angle(anchor[:, 6].float() + turn / total)
-    return torch.cat([mean / total[:, None], heading[:, None]], dim=1).to(candidates.dtype)
+    return torch.cat([mean / total[:, None], heading[:, None]], dim=1)

@@ -224,14 +224,6 @@ def test_padded_public_functions():
 
 
 @requires_compiled
-@pytest.mark.parametrize("with_labels", [False, True])
-def test_padded_opcheck(with_labels):
-    boxes, scores, labels = scene(17, objects=4, per_object=5)
-    args = (boxes, scores, labels if with_labels else None, 0.3, "3d", -1)
-    torch.library.opcheck(torch.ops.pillar_ext.nms_rotated_padded.default, args)
-
-
-@requires_compiled
 def test_padded_torch_compile_fullgraph_has_static_shapes():
     boxes, scores, labels = scene(18, objects=5, per_object=6)
 
@@ -259,11 +251,12 @@ def test_kernel_matches_reference_on_random_scenes(iou_type):
 
 
 @requires_compiled
+@pytest.mark.parametrize("op", ["nms_rotated", "nms_rotated_padded"])
 @pytest.mark.parametrize("with_labels", [False, True])
-def test_opcheck(with_labels):
+def test_opcheck(op, with_labels):
     boxes, scores, labels = scene(8, objects=4, per_object=5)
     args = (boxes, scores, labels if with_labels else None, 0.3, "3d", -1)
-    torch.library.opcheck(torch.ops.pillar_ext.nms_rotated.default, args)
+    torch.library.opcheck(getattr(torch.ops.pillar_ext, op).default, args)
 
 
 @requires_compiled
