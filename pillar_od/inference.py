@@ -94,7 +94,7 @@ class StaticFrames:
     a CUDA graph (see the module docstring).
 
     ``StaticFrames(model, task, capacity, width, batch_size, device, cuda_graph, compile_frame)(clouds)``
-    takes ``batch_size`` prepared clouds ``[N_i, width]`` on ``device`` (``sum N_i <=
+    takes ``batch_size`` prepared clouds ``[N_i, width]`` on any device (``sum N_i <=
     capacity``) and returns their :class:`~pillar_od.task.decode.PaddedDetections`, which
     the next call overwrites when a graph runs (copy or unpad them first)."""
 
@@ -170,10 +170,13 @@ class StaticFrames:
         return self.output
 
 
-def check_capacity(capacity: int | None, cuda_graph: bool, device: torch.device) -> int | None:
-    """``capacity`` itself when valid for :class:`Detector`; raises ValueError otherwise."""
+def check_capacity(capacity: int | None, cuda_graph: bool, compile_frame: bool, device: torch.device) -> int | None:
+    """``capacity`` itself when valid for :class:`Detector` with these options; raises
+    ValueError otherwise."""
     if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1):
         raise ValueError(f"capacity must be a positive int or None, got {capacity!r}")
+    if compile_frame and capacity is None:
+        raise ValueError("compile_frame=True needs a capacity (the compiled frame's fixed number of point rows)")
     if cuda_graph and capacity is None:
         raise ValueError("cuda_graph=True needs a capacity (the graph's fixed number of point rows)")
     if cuda_graph and device.type != "cuda":
@@ -205,10 +208,8 @@ class Detector:
         compiles, which takes tens of seconds)."""
         self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
-        self.capacity = check_capacity(capacity, cuda_graph, self.device)
+        self.capacity = check_capacity(capacity, cuda_graph, compile_frame, self.device)
         self.cuda_graph = cuda_graph
-        if compile_frame and capacity is None:
-            raise ValueError("compile_frame=True needs a capacity (the compiled frame's fixed number of point rows)")
         self.compile_frame = compile_frame
         self.config = config
         self.task = build_task(config)
@@ -249,7 +250,8 @@ class Detector:
         total = sum(c.shape[0] for c in clouds)
         if self.capacity is not None:
             if total <= self.capacity:
-                return self.static_frames(len(clouds))([c.to(self.device) for c in clouds]).frames()
+                # The buffers' copy_ moves the clouds to the device: no copy of them first.
+                return self.static_frames(len(clouds))(clouds).frames()
             warnings.warn(
                 f"{total} points exceed the static frame path's capacity={self.capacity}; this batch "
                 "runs the default path (the same detections, with host synchronisations)",

@@ -152,9 +152,9 @@ def padded_nms_per_class(
     candidate order.
     """
     t = boxes.shape[0]
-    fusion = config.box_fusion_iou is not None
+    fusion_iou = config.box_fusion_iou
     kept = torch.zeros(t + 1, dtype=torch.bool, device=boxes.device)  # row t: a sink for padding
-    fused = torch.cat([boxes, boxes.new_zeros((1, 7))]) if fusion else boxes
+    fused = boxes if fusion_iou is None else torch.cat([boxes, boxes.new_zeros((1, 7))])
     for i, c in enumerate(classes):
         assert c.nms_iou is not None  # ClassConfig fills it
         members = valid & (class_index == i)
@@ -171,10 +171,8 @@ def padded_nms_per_class(
         mine = (order >= 0) & members[position]
         slot = torch.where(mine, position, t)
         kept[slot] = True
-        if config.box_fusion_iou is not None:
-            fused = padded_fuse_boxes(
-                fused, boxes, scores, members, position, mine, config.box_fusion_iou, config.max_boxes
-            )
+        if fusion_iou is not None:
+            fused = padded_fuse_boxes(fused, boxes, scores, members, position, mine, fusion_iou, config.max_boxes)
     kept = kept[:t]
     m = min(config.max_boxes, t)
     ranked = torch.where(kept, scores, -1.0)
