@@ -170,7 +170,7 @@ def padded_nms_per_class(
         position = order.clamp(min=0)
         mine = (order >= 0) & members[position]
         slot = torch.where(mine, position, t)
-        kept[slot] = True
+        kept.index_fill_(0, slot, True)  # (kept[slot] = True copies a host scalar: no graph capture)
         if fusion_iou is not None:
             fused = padded_fuse_boxes(fused, boxes, scores, members, position, mine, fusion_iou, config.max_boxes)
     kept = kept[:t]
@@ -223,7 +223,7 @@ def padded_fuse_boxes(
     owner[slot] = torch.arange(m, device=candidates.device)  # a kept box owns itself
     owner = owner[:t]
     is_anchor = torch.zeros(t + 1, dtype=torch.bool, device=candidates.device)
-    is_anchor[slot] = True
+    is_anchor.index_fill_(0, slot, True)
     member = close.any(dim=0) | is_anchor[:t]
     # Non-members weigh 0 (and their values are zeroed, so that no inf or NaN leaks in).
     weight = torch.where(member, scores.float(), 0.0)

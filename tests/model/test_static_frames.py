@@ -184,6 +184,38 @@ def test_point_mask_errors_name_the_problem():
         model(batch.points, batch.point_batch, 2, point_mask=torch.ones(n, dtype=torch.bool))
 
 
+@pytest.mark.parametrize("head", sorted(HEAD_TYPES))
+def test_padded_path_builds_no_tensor_from_host_data(head):
+    """The static frame (masked forward and padded decoding), after a first call that fills
+    the per-device constants, creates no tensor from Python data (``aten::lift_fresh``, e.g.
+    ``mask[index] = True``): on CUDA each is a host-to-device copy, which a CUDA graph cannot
+    capture (the CPU cannot show the capture error itself)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    cfg = tiny_config("kitti_3class", [f"model.head.type={head}", *DECODE, "decode.box_fusion_iou=0.5"])
+    model = distinct_scores(eval_model(cfg))
+    task = build_task(cfg)
+    batch = two_frames(cfg)
+    points, point_batch, mask = padded_batch(batch, PADDING)
+
+    def frame():
+        with torch.no_grad():
+            return task.predict_padded(model(points, point_batch, batch.batch_size, point_mask=mask))
+
+    class CountLifts(TorchDispatchMode):
+        lifts: list[str] = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten.lift_fresh.default:
+                CountLifts.lifts.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    frame()
+    with CountLifts():
+        frame()
+    assert CountLifts.lifts == []
+
+
 def test_detector_with_a_capacity_gives_the_default_detections():
     cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.box_fusion_iou=0.5"])
     model = distinct_scores(eval_model(cfg))
