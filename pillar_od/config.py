@@ -590,6 +590,12 @@ class TrainConfig:
     ema_decay: float = 0.999
     amp: Literal["auto", "bf16", "fp16", "off"] = "auto"  # auto: bf16 if supported, else fp16 on CUDA
     channels_last: bool = True
+    # torch.compile of the dense networks (view CNNs, backbone, heads; PillarOD.compile_dense):
+    # the first steps compile (a minute or more), later ones run fused kernels.
+    compile: bool = False
+    # cuDNN picks the fastest convolution algorithm for each shape it meets (CUDA only): the
+    # canvases have fixed shapes, so the search runs once in the first steps.
+    cudnn_benchmark: bool = True
     seed: int = 0
     log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
     checkpoint_every: int = 1000  # steps between checkpoints (and always at the end)

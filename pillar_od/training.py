@@ -262,6 +262,10 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
     # Module.to takes memory_format (torch's overloads for it omit the keyword).
     model = model.to(device, memory_format=torch.channels_last if tc.channels_last else torch.contiguous_format)  # type: ignore[call-overload]
     ema = ModelEMA(model, tc.ema_decay)
+    if tc.compile:
+        model.compile_dense()  # after the EMA's copy: evaluation runs the average eagerly
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = tc.cudnn_benchmark
     # The fused kernel on a GPU: one launch for every parameter's update instead of a few per
     # tensor. The CPU keeps torch's default implementation.
     optimizer = torch.optim.Adam(

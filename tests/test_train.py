@@ -343,3 +343,39 @@ def test_a_training_step_builds_no_tensor_from_host_data(head):
     with CountLifts():
         training.train_step(state, batch, cfg, torch.device("cpu"), None)
     assert CountLifts.lifts == 0
+
+
+@pytest.mark.slow
+def test_compiled_dense_networks_train_like_the_eager_model():
+    """``train.compile``: the same gradients as eager (up to the fused kernels' float
+    rounding), the same losses over two steps, and the same parameter names (checkpoints,
+    EMA)."""
+    from pillar_od.data.build import build_dataset
+    from pillar_od.data.frame import collate
+    from pillar_od.distributed import DistInfo
+
+    frames = build_dataset(load_config("synthetic_tiny").data, "val")
+    batches = [collate([frames[0], frames[1]]), collate([frames[2], frames[3]])]
+    runs = {}
+    for compiled in (False, True):
+        cfg = load_config("synthetic_tiny", [f"train.compile={str(compiled).lower()}"])
+        torch.manual_seed(0)
+        state = training.build_state(cfg, DistInfo(), 100, None)
+        state.model.train()
+        # The first gradients, before Adam: its first steps are about lr * sign(gradient),
+        # which turns rounding in the near-zero gradients into full steps.
+        output = state.trained(batches[0].points, batches[0].point_batch, batches[0].batch_size)
+        loss = training.compute_loss(state.task, output, batches[0]).total
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in state.model.named_parameters()}
+        losses = [loss.item(), training.train_step(state, batches[1], cfg, torch.device("cpu"), None)[0].total.item()]
+        runs[compiled] = losses, grads
+    (eager_loss, eager_grads), (compiled_loss, compiled_grads) = runs[False], runs[True]
+    assert compiled_loss == pytest.approx(eager_loss, rel=1e-4)
+    assert list(compiled_grads) == list(eager_grads)
+    # In float32 the BN chains amplify the fused kernels' rounding to a few percent in some
+    # entries (float64 agrees to 1e-13: tests/model/test_detector.py); the direction of
+    # every parameter's gradient still agrees.
+    for name, grad in eager_grads.items():
+        cosine = torch.nn.functional.cosine_similarity(compiled_grads[name].flatten(), grad.flatten(), dim=0)
+        assert cosine > 0.999, f"{name}: gradient direction differs (cosine {float(cosine):.5f})"

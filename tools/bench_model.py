@@ -71,12 +71,7 @@ def matmul_tflops(device: torch.device, dtype: torch.dtype) -> float:
 def compile_dense(model: PillarOD) -> PillarOD:
     """A copy whose dense networks (view CNNs, backbone, heads) run through torch.compile;
     the point side (data-dependent sizes, custom ops) stays eager."""
-    compiled = copy.deepcopy(model)
-    for name in list(compiled.view_nets.keys()):
-        compiled.view_nets[name] = torch.compile(compiled.view_nets[name])
-    compiled.backbone = torch.compile(compiled.backbone)
-    compiled.heads = torch.compile(compiled.heads)
-    return compiled
+    return copy.deepcopy(model).compile_dense()
 
 
 def bench_preset(preset: str, args, device: torch.device) -> dict:

@@ -5,6 +5,7 @@ targets, loss, backward, clipping, Adam, schedule, EMA), and what feeds it.
     python tools/bench_train.py --preset ablation_vehicle --batch 4
     python tools/bench_train.py --device cuda --profile prof.txt      # + torch.profiler tables
     python tools/bench_train.py --loader                              # + the DataLoader's pace
+    python tools/bench_train.py --variant compiled train.compile=true --variant b4 train.batch_size=4
 
 Reports per preset: milliseconds per step (median of ``--iters``), frames/s, peak device
 memory, and with ``--profile`` the operators by device and by host time plus the host
@@ -12,6 +13,8 @@ synchronisations per step (``aten::_local_scalar_dense``: ``.item()``/``bool(ten
 ``aten::nonzero``; ``cudaStreamSynchronize``), which stall the CPU until the GPU has caught
 up and leave the GPU idle while the next kernels are queued. ``--loader`` times the
 preset's own DataLoader (workers, augmentation, collation) on this machine's cores.
+``--variant NAME KEY=VALUE...`` adds a row per preset with those overrides on top of
+``--set`` (after the plain row, in the same process), to compare options in one job.
 
 The step runs on pre-collated batches of synthetic frames without augmentation, so it
 measures the device path alone. Run it from another checkout (``PYTHONPATH=<tree>``) to
@@ -43,8 +46,9 @@ from pillar_od.profiling import sync
 SYNC_EVENTS = ("aten::_local_scalar_dense", "aten::nonzero", "cudaStreamSynchronize", "cudaDeviceSynchronize")
 
 
-def bench_preset(preset: str, args, device: torch.device) -> dict:
+def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, list[str]] = ("", [])) -> dict:
     overrides = [f"train.batch_size={args.batch}", *args.set] if args.batch else list(args.set)
+    overrides += variant[1]
     cfg = load_config(preset, overrides)
     amp = autocast_dtype(cfg.train.amp, device)
     val = build_dataset(cfg.data, "val")  # no augmentation: the same batches for every version
@@ -73,6 +77,8 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     step_ms = statistics.median(times)
     result = {
         "preset": preset,
+        "variant": variant[0],
+        "overrides": overrides,
         "batch": b,
         "dtype": str(amp).replace("torch.", "") if amp else "fp32",
         "points_per_frame": sum(f.points.shape[0] for f in frames) / len(frames),
@@ -81,13 +87,13 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
         "peak_memory_mb": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
     }
     if args.profile:
-        result["profile"] = profile_steps(step, args, device, preset)
+        result["profile"] = profile_steps(step, args, device, f"{preset} {variant[0]}".strip())
     if args.loader:
         result["loader_frames_per_s"] = loader_pace(cfg, device, args.loader_batches)
     return result
 
 
-def profile_steps(step, args, device: torch.device, preset: str) -> dict:
+def profile_steps(step, args, device: torch.device, label: str) -> dict:
     """``--profile-steps`` steps under torch.profiler: tables to ``--profile`` (appended)
     and the host synchronisations per step."""
     from torch.profiler import ProfilerActivity, profile
@@ -101,7 +107,7 @@ def profile_steps(step, args, device: torch.device, preset: str) -> dict:
     counts = {e.key: e.count / args.profile_steps for e in averages if e.key in SYNC_EVENTS}
     sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     with open(args.profile, "a") as handle:
-        handle.write(f"## {preset} ({args.profile_steps} steps)\n\nper step: {json.dumps(counts)}\n\n")
+        handle.write(f"## {label} ({args.profile_steps} steps)\n\nper step: {json.dumps(counts)}\n\n")
         handle.write(averages.table(sort_by=sort, row_limit=args.profile_rows) + "\n")
         handle.write(averages.table(sort_by="self_cpu_time_total", row_limit=args.profile_rows) + "\n\n")
     return {"syncs_per_step": counts}
@@ -132,27 +138,42 @@ def main(argv=None) -> int:
     parser.add_argument("--profile-rows", type=int, default=25)
     parser.add_argument("--loader", action="store_true", help="also time the preset's DataLoader")
     parser.add_argument("--loader-batches", type=int, default=20)
+    parser.add_argument(
+        "--variant",
+        action="append",
+        nargs="+",
+        default=[],
+        metavar="NAME KEY=VALUE",
+        help="a further row per preset: a name, then config overrides (repeatable)",
+    )
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args(argv)
     if min(args.frames, args.iters, args.profile_steps, args.loader_batches) < 1 or args.warmup < 0:
         parser.error("--frames, --iters, --profile-steps and --loader-batches must be positive, --warmup >= 0")
+    variants: list[tuple[str, list[str]]] = [("", [])]
+    for spec in args.variant:
+        if len(spec) < 2 or "=" in spec[0] or not all("=" in item for item in spec[1:]):
+            parser.error(f"--variant takes a name and then KEY=VALUE overrides, got {' '.join(spec)!r}")
+        variants.append((spec[0], spec[1:]))
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(f"# training step, {name}, torch {torch.__version__}, code from {Path(training.__file__).parents[1]}")
     results = []
     for preset in args.preset:
-        r = bench_preset(preset, args, device)
-        results.append(r)
-        mem = f"{r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] is not None else "-"
-        line = (
-            f"{preset}: batch {r['batch']} {r['dtype']}, {r['points_per_frame']:.0f} points/frame: "
-            f"{r['step_ms']:.1f} ms/step, {r['frames_per_s']:.1f} frames/s, peak {mem}"
-        )
-        if "profile" in r:
-            line += f"; syncs/step {r['profile']['syncs_per_step']}"
-        if "loader_frames_per_s" in r:
-            line += f"; loader {r['loader_frames_per_s']:.1f} frames/s"
-        print(line, flush=True)
+        for variant in variants:
+            r = bench_preset(preset, args, device, variant)
+            results.append(r)
+            mem = f"{r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] is not None else "-"
+            label = f"{preset} [{variant[0]}: {' '.join(variant[1])}]" if variant[0] else preset
+            line = (
+                f"{label}: batch {r['batch']} {r['dtype']}, {r['points_per_frame']:.0f} points/frame: "
+                f"{r['step_ms']:.1f} ms/step, {r['frames_per_s']:.1f} frames/s, peak {mem}"
+            )
+            if "profile" in r:
+                line += f"; syncs/step {r['profile']['syncs_per_step']}"
+            if "loader_frames_per_s" in r:
+                line += f"; loader {r['loader_frames_per_s']:.1f} frames/s"
+            print(line, flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0

@@ -93,8 +93,10 @@ if want bench_train; then
   fi
   step "training step benchmark"
   # shellcheck disable=SC2086
-  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args --profile "$OUT/train_profile.txt" \
-    --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
+  # BENCH_TRAIN_VARIANTS: further rows for the checkout only (options the baseline may lack),
+  # e.g. "--variant compiled train.compile=true --variant b4 train.batch_size=4".
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args ${BENCH_TRAIN_VARIANTS:-} \
+    --profile "$OUT/train_profile.txt" --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then

@@ -81,6 +81,22 @@ class PillarOD(nn.Module):
                     init_he_uniform(child)
         set_batch_norm(self, config.bn_momentum, config.bn_eps)
 
+    def compile_dense(self, **options) -> PillarOD:
+        """Compiles the dense networks (view CNNs, backbone, heads) in place with
+        ``torch.compile`` (``options`` pass through, e.g. ``mode``); returns ``self``.
+
+        Their inputs are canvases of fixed shape, so each compiles once per batch size, and in
+        training the backward of their BN + ReLU chains fuses too. The point-wise stages stay
+        eager: their sizes change with every frame and their work is our own kernels.
+        ``Module.compile`` keeps the parameter names, so state dicts, the EMA and
+        checkpoints are the same as without it.
+        """
+        for net in self.view_nets.values():
+            net.compile(**options)
+        self.backbone.compile(**options)
+        self.heads.compile(**options)
+        return self
+
     def in_range(self, points: torch.Tensor) -> torch.Tensor:
         """``[N]`` bool: the point lies over the BEV grid and within the z range of at least
         one view (``model.grid.z_range`` when no view is used); each view then sees only the
