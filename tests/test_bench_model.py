@@ -43,3 +43,24 @@ def test_bench_model_on_the_cpu(tmp_path, capsys):
         ("static", "bf16"),
         ("static", "fp32"),
     ]
+
+
+def test_a_failing_path_is_reported_and_the_other_rows_still_run(tmp_path, capsys, monkeypatch):
+    """On a GPU lease one broken path (say, a CUDA graph capture error) must not cost the
+    rows after it: the row says FAILED with the error, the run goes on, the exit code is 1."""
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("capture failed")
+
+    monkeypatch.setattr(bench, "StaticFrames", broken)
+    out = tmp_path / "bench.json"
+    args = ["--device", "cpu", "--preset", "synthetic_tiny", "--iters", "1", "--warmup", "0", "--frames", "1"]
+    args += ["--threads", "1", "--dtypes", "fp32", "--json", str(out)]
+    assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 1
+    text = capsys.readouterr().out
+    assert "fp32   static    FAILED: RuntimeError: capture failed" in text
+    (result,) = json.loads(out.read_text())["results"]
+    eager, static = result["inference"]
+    assert eager["path"] == "eager" and eager["latency_ms"] > 0
+    assert static == {"dtype": "fp32", "path": "static", "error": "RuntimeError: capture failed"}
+    assert "training step (batch 2" in text  # the rows after the failure ran

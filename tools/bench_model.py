@@ -31,6 +31,7 @@ import copy
 import json
 import platform
 import statistics
+import traceback
 from datetime import date
 
 import torch
@@ -127,8 +128,14 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     for path, make_run in variants:
         for dtype_name in args.dtypes:
             dtype = DTYPES[dtype_name]
-            run = make_run(dtype)
-            ms = median_ms(run, device, len(inputs), args.warmup, args.iters)
+            try:
+                run = make_run(dtype)
+                ms = median_ms(run, device, len(inputs), args.warmup, args.iters)
+            except Exception as exc:  # one broken path must not cost the other rows of a GPU job
+                traceback.print_exc()
+                print(f"  FAILED {preset} {path} {dtype_name}: {type(exc).__name__}: {exc}", flush=True)
+                result["inference"].append({"dtype": dtype_name, "path": path, "error": f"{type(exc).__name__}: {exc}"})
+                continue
             if dtype_name not in rates:
                 rates[dtype_name] = matmul_tflops(device, dtype or torch.float32)
             rate = rates[dtype_name]
@@ -206,6 +213,9 @@ def print_report(results: list[dict], header: str) -> None:
         )
         print(f"{'dtype':<6} {'path':<9} {'latency ms':>11} {'FPS':>8} {'peak MB':>9} {'floor ms':>9} {'x floor':>8}")
         for row in r["inference"]:
+            if "error" in row:
+                print(f"{row['dtype']:<6} {row['path']:<9} FAILED: {row['error']}")
+                continue
             mem = f"{row['peak_memory_mb']:.0f}" if row["peak_memory_mb"] is not None else "-"
             print(
                 f"{row['dtype']:<6} {row['path']:<9} {row['latency_ms']:>11.2f} {row['fps']:>8.1f} {mem:>9} "
@@ -272,7 +282,7 @@ def main(argv=None) -> int:
         with open(args.json, "w") as f:
             json.dump({"header": header, "device": name, "torch": torch.__version__, "results": results}, f, indent=1)
         print(f"\nwrote {args.json}")
-    return 0
+    return 1 if any("error" in row for r in results for row in r["inference"]) else 0
 
 
 if __name__ == "__main__":
