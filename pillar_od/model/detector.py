@@ -39,6 +39,22 @@ def check_point_chunk(point_chunk: int | None) -> int | None:
     return point_chunk
 
 
+def check_point_batch_values(point_batch: torch.Tensor, batch_size: int) -> None:
+    """Raises unless every value of ``point_batch`` lies in ``[0, batch_size)``. On the CPU
+    only: on CUDA the check would read back to the host every step (a stall of the whole
+    pipeline, and no CUDA graph could hold the frame); there the loaders' collate builds
+    point_batch in range."""
+    if (
+        point_batch.device.type == "cpu"
+        and point_batch.numel()
+        and not torch.compiler.is_compiling()
+        and not (int(point_batch.min()) >= 0 and int(point_batch.max()) < batch_size)
+    ):
+        raise ValueError(
+            f"point_batch values must be in [0, batch_size={batch_size}), got [{int(point_batch.min())}, {int(point_batch.max())}]"
+        )
+
+
 def _only(projection: Projection, keep: torch.Tensor | None) -> Projection:
     """``projection`` with the points outside ``keep [N]`` (bool) moved off the grid (cell
     -1: no pillar, no statistics, zero gathered features); ``keep=None``: unchanged."""
@@ -147,17 +163,7 @@ class PillarOD(nn.Module):
             raise ValueError(f"points must be [N, {3 + f}] (x, y, z and {f} features), got {tuple(points.shape)}")
         if point_batch.shape != (points.shape[0],):
             raise ValueError(f"point_batch must be [{points.shape[0]}], got {tuple(point_batch.shape)}")
-        # Value check on the CPU only: on CUDA it would read back to the host every step (a
-        # stall of the whole pipeline); there the loaders' collate builds point_batch in range.
-        if (
-            point_batch.device.type == "cpu"
-            and point_batch.numel()
-            and not torch.compiler.is_compiling()
-            and not (int(point_batch.min()) >= 0 and int(point_batch.max()) < batch_size)
-        ):
-            raise ValueError(
-                f"point_batch values must be in [0, batch_size={batch_size}), got [{int(point_batch.min())}, {int(point_batch.max())}]"
-            )
+        check_point_batch_values(point_batch, batch_size)
         chunk = check_point_chunk(point_chunk)
         if point_mask is not None:
             self._check_point_mask(point_mask, points, chunk)

@@ -184,14 +184,38 @@ def test_point_mask_errors_name_the_problem():
         model(batch.points, batch.point_batch, 2, point_mask=torch.ones(n, dtype=torch.bool))
 
 
+# Operators that a CUDA graph cannot capture: a tensor made from Python data (a host-to-device
+# copy on CUDA, e.g. ``mask[index] = True``) and those whose result size or value the host
+# must read back (``nonzero``, ``.item()``, ...).
+UNCAPTURABLE = {
+    torch.ops.aten.lift_fresh.default,
+    torch.ops.aten.nonzero.default,
+    torch.ops.aten._local_scalar_dense.default,
+    torch.ops.aten.masked_select.default,
+    torch.ops.aten._unique2.default,
+    torch.ops.aten.unique_consecutive.default,
+}
+
+
+def bool_indexing(func, args) -> bool:
+    """``x[mask]`` with a boolean mask (a hidden ``nonzero``)."""
+    if func not in (torch.ops.aten.index.Tensor, torch.ops.aten.index_put_.default, torch.ops.aten.index_put.default):
+        return False
+    return any(t is not None and t.dtype == torch.bool for t in args[1])
+
+
 @pytest.mark.parametrize("head", sorted(HEAD_TYPES))
-def test_padded_path_builds_no_tensor_from_host_data(head):
+def test_padded_path_has_no_operator_a_cuda_graph_cannot_capture(head, monkeypatch):
     """The static frame (masked forward and padded decoding), after a first call that fills
-    the per-device constants, creates no tensor from Python data (``aten::lift_fresh``, e.g.
-    ``mask[index] = True``): on CUDA each is a host-to-device copy, which a CUDA graph cannot
-    capture (the CPU cannot show the capture error itself)."""
+    the per-device constants, creates no tensor from Python data and reads nothing back to
+    the host: on CUDA either breaks the graph capture, which the CPU cannot show itself."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
+    from pillar_od.model import detector
+
+    # The forward's check of point_batch's values reads them back, on the CPU only (on CUDA
+    # it does not run): out of this test.
+    monkeypatch.setattr(detector, "check_point_batch_values", lambda point_batch, batch_size: None)
     cfg = tiny_config("kitti_3class", [f"model.head.type={head}", *DECODE, "decode.box_fusion_iou=0.5"])
     model = distinct_scores(eval_model(cfg))
     task = build_task(cfg)
@@ -202,18 +226,18 @@ def test_padded_path_builds_no_tensor_from_host_data(head):
         with torch.no_grad():
             return task.predict_padded(model(points, point_batch, batch.batch_size, point_mask=mask))
 
-    class CountLifts(TorchDispatchMode):
-        lifts: list[str] = []
+    class Uncapturable(TorchDispatchMode):
+        found: list[str] = []
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if func is torch.ops.aten.lift_fresh.default:
-                CountLifts.lifts.append(str(func))
+            if func in UNCAPTURABLE or bool_indexing(func, args):
+                Uncapturable.found.append(str(func))
             return func(*args, **(kwargs or {}))
 
     frame()
-    with CountLifts():
+    with Uncapturable():
         frame()
-    assert CountLifts.lifts == []
+    assert Uncapturable.found == []
 
 
 def test_detector_with_a_capacity_gives_the_default_detections():
