@@ -12,7 +12,7 @@
 # TRAIN_ARGS), headings (tools/compare_headings.py; see HEADING_ARGS), ablate (tools/ablate.py;
 # see ABLATE_ARGS: the table and its options; ABLATE_TIMEOUT), ablate_bg (the same, started
 # before the CUDA tests and run beside them).
-# Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
+# TESTS_PATHS narrows the CUDA tests (default: tests). Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
 # PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 copies the built one to $OUT.
 # Wheels for test-only packages missing on the machine may be carried in .whl/.
@@ -66,7 +66,8 @@ if want tests; then
   # no registry): carry its wheel, e.g. `pip download shapely --python-version 3.12
   # --only-binary=:all: --platform manylinux2014_x86_64 --no-deps -d .whl`.
   python3 -c "import shapely" 2>/dev/null || echo "WARNING: no shapely here: the geometry op tests will not collect; carry its wheel in .whl/"
-  timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda tests 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
+  # shellcheck disable=SC2086
+  timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda ${TESTS_PATHS:-tests} 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_ops; then
@@ -79,6 +80,11 @@ fi
 if want bench_decoration; then
   step "decoration benchmark (fused op against the torch chain, Waymo-scale frame)"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_decoration.py --device cuda --json "$OUT/bench_decoration.json" 2>&1 | tee "$OUT/bench_decoration.txt"
+  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+fi
+if want bench_model && [ -f tools/bench_model.py ]; then
+  step "model benchmarks"
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_train; then
@@ -97,11 +103,6 @@ if want bench_train; then
   # e.g. "--variant compiled train.compile=true --variant b4 train.batch_size=4".
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args ${BENCH_TRAIN_VARIANTS:-} \
     --profile "$OUT/train_profile.txt" --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-fi
-if want bench_model && [ -f tools/bench_model.py ]; then
-  step "model benchmarks"
-  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want train; then
