@@ -7,6 +7,7 @@ for variable point and box counts.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, fields, replace
 
 import torch
@@ -81,6 +82,9 @@ class Batch:
             ``ignore_box_batch [I]`` int64 the frame of each.
         frame_ids: the frames' ids, in batch order.
         frames: the original frames (on the CPU), for evaluation and pictures.
+        box_counts, ignore_counts: boxes and ignore regions per frame, on the host: frame b's
+            rows are a slice of ``boxes`` (``ignore_boxes``), so code on a GPU can take
+            them without reading ``box_batch`` back.
     """
 
     points: torch.Tensor
@@ -94,6 +98,15 @@ class Batch:
     ignore_box_batch: torch.Tensor
     frame_ids: list[str]
     frames: list[Frame] = field(default_factory=list, repr=False)
+    box_counts: tuple[int, ...] = ()
+    ignore_counts: tuple[int, ...] = ()
+
+    def frame_slices(self, counts: tuple[int, ...]) -> list[slice]:
+        """Per frame, the slice of its rows in a per-frame concatenation with ``counts``."""
+        if len(counts) != self.batch_size:
+            raise ValueError(f"{len(counts)} per-frame counts for a batch of {self.batch_size} frames")
+        ends = list(itertools.accumulate(counts))
+        return [slice(end - count, end) for count, end in zip(counts, ends)]
 
     @property
     def batch_size(self) -> int:
@@ -144,4 +157,6 @@ def collate(frames: list[Frame]) -> Batch:
         ignore_box_batch=batch_of([r.shape[0] for r in ignore]),
         frame_ids=[f.frame_id for f in frames],
         frames=list(frames),
+        box_counts=tuple(f.boxes.shape[0] for f in frames),
+        ignore_counts=tuple(r.shape[0] for r in ignore),
     )

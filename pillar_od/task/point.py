@@ -165,27 +165,32 @@ def assign_point_targets(
     n = points.shape[0]
     box_class = classes.class_index(batch.labels.to(device))
     learnable = (box_class >= 0) & (batch.num_points.to(device) >= min_box_points)
-    box_batch = batch.box_batch.to(device)
-    ignore_boxes, ignore_batch = batch.ignore_boxes.to(device).float(), batch.ignore_box_batch.to(device)
+    ignore_boxes = batch.ignore_boxes.to(device).float()
 
+    # Per frame, every point is tested against the frame's boxes (the other frames' points are
+    # masked out after): the slices come from the host's counts, so nothing is read back, at
+    # the cost of B times the tests (cheap next to the network). Boxes of classes the model
+    # does not predict get zero size, which contains nothing, so the lowest containing box
+    # is the lowest of a predicted class, as the rule says.
+    testable = torch.where((box_class >= 0)[:, None], boxes, boxes.new_zeros(()))
     owner = torch.full((n,), -1, dtype=torch.int64, device=device)  # index into boxes
-    cls_weight = torch.ones(n, device=device)
-    for b in range(batch.batch_size):
-        mine = torch.nonzero(point_batch == b).squeeze(1)
-        in_frame = torch.nonzero((box_batch == b) & (box_class >= 0)).squeeze(1)
-        if mine.numel() and in_frame.numel():
-            inside = pillar_ext.points_in_boxes(points[mine], boxes[in_frame])
-            owner[mine] = torch.where(inside >= 0, in_frame[inside.clamp(min=0)], -1)
-        regions = ignore_boxes[ignore_batch == b]
-        if mine.numel() and regions.numel():
-            in_region = pillar_ext.points_in_boxes(points[mine], regions, bev_only=True) >= 0
-            foreground = (owner[mine] >= 0) & learnable[owner[mine].clamp(min=0)]
-            cls_weight[mine] = torch.where(in_region & ~foreground, 0.0, cls_weight[mine])
+    in_region = torch.zeros(n, dtype=torch.bool, device=device)
+    box_slices, region_slices = batch.frame_slices(batch.box_counts), batch.frame_slices(batch.ignore_counts)
+    for b, (box_rows, region_rows) in enumerate(zip(box_slices, region_slices)):
+        mine = point_batch == b
+        if box_rows.stop > box_rows.start and n:
+            inside = pillar_ext.points_in_boxes(points, testable[box_rows])
+            owner = torch.where(mine & (inside >= 0), inside + box_rows.start, owner)
+        if region_rows.stop > region_rows.start and n:
+            inside = pillar_ext.points_in_boxes(points, ignore_boxes[region_rows], bev_only=True)
+            in_region |= mine & (inside >= 0)
 
     owned = owner >= 0
     box = owner.clamp(min=0)
     positive = owned & learnable[box] if boxes.numel() else owned
-    cls_weight = torch.where(owned & ~positive, 0.0, cls_weight)
+    # Weight 0: inside a box too sparse to learn, or over an ignore region without being
+    # foreground.
+    cls_weight = (~((owned & ~positive) | (in_region & ~positive))).float()
     positive_index = torch.nonzero(positive).squeeze(1)
     positive_box = owner[positive_index]
     positive_class = box_class[positive_box]

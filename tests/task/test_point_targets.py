@@ -83,3 +83,28 @@ def test_grid_coordinates_put_a_cell_centre_at_half_cell_units():
     grid = Grid(origin=(-4.0, -2.0), cell=(2.0, 1.0), shape=(4, 4))
     xy = torch.tensor([[-3.0, -1.5], [3.0, 1.5], [-4.0, -2.0]])
     torch.testing.assert_close(grid_coordinates(xy, grid), torch.tensor([[0.5, 0.5], [3.5, 3.5], [0.0, 0.0]]))
+
+
+def test_targets_of_several_frames_read_back_only_the_positive_count():
+    """The frames' boxes and ignore regions are sliced by the host's counts: the only value
+    read back (one ``nonzero``, a GPU sync) is the list of foreground points."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    reads = []
+
+    class CountReads(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func in (torch.ops.aten.nonzero.default, torch.ops.aten._local_scalar_dense.default):
+                reads.append(str(func))
+            elif func is torch.ops.aten.index.Tensor and any(t is not None and t.dtype == torch.bool for t in args[1]):
+                reads.append("boolean mask")
+            return func(*args, **(kwargs or {}))
+
+    region = [[2.5, 0.0, 1.0, 1.0, 1.0, 0.1, 0.0]]
+    batch = frames_with([BOX, BOX], box_batch=[0, 1], batch_size=2, ignore={1: region})
+    points, point_batch = torch.tensor(POINTS + POINTS), torch.tensor([0] * 5 + [1] * 5)
+    table = ClassTable(VEHICLE)
+    with CountReads():
+        t = assign_point_targets(batch, points, point_batch, table, BoxCoder(table.priors, "sincos"))
+    assert t.positive_index.tolist() == [0, 1, 5, 6] and t.cls_weight.tolist() == [1] * 7 + [0, 1, 1]
+    assert reads == ["aten.nonzero.default"]
