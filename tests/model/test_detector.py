@@ -169,3 +169,34 @@ def test_points_above_the_bev_range_reach_the_cylindrical_view():
             a = model(frame.points, torch.zeros(frame.points.shape[0], dtype=torch.int64), 1)
             b = model(torch.cat([frame.points, high]), torch.zeros(frame.points.shape[0] + 1, dtype=torch.int64), 1)
         assert (not torch.equal(a.cls_logits, b.cls_logits)) == changes, views
+
+
+@pytest.mark.slow
+def test_compiled_dense_networks_compute_what_the_eager_ones_do():
+    """``PillarOD.compile_dense`` (``train.compile``) in float64, where rounding cannot hide
+    a difference: each view CNN and the backbone give the eager outputs and gradients in
+    training mode (batch statistics, the case train.compile runs), to 1e-9."""
+    import copy
+
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    eager = PillarOD(cfg.model).double()
+    compiled = copy.deepcopy(eager).compile_dense()
+    nets = [(f"view_nets.{v.name}", v.grid.shape, cfg.model.view_net.embed_channels) for v in eager.views]
+    nets.append(("backbone", eager.bev.grid.shape, cfg.model.fusion_channels))
+    g = torch.Generator().manual_seed(1)
+    for name, (h, w), channels in nets:
+        for training in (True,):
+            canvas = torch.randn(2, channels, h, w, generator=g, dtype=torch.float64)
+            canvas = canvas * (torch.rand(2, 1, h, w, generator=g, dtype=torch.float64) < 0.2)  # sparse, like pillars
+            results = []
+            for model in (eager, compiled):
+                net = model.get_submodule(name).train(training)
+                out = net(canvas)
+                weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+                grads = torch.autograd.grad((out * weights).sum(), list(net.parameters()))
+                results.append((out, grads))
+            (want, want_grads), (got, got_grads) = results
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9, msg=f"{name} (training={training})")
+            for a, b in zip(got_grads, want_grads):
+                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"{name} gradients (training={training})")
