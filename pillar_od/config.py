@@ -585,6 +585,12 @@ class TrainConfig:
     lr_start: float = 3e-4
     lr_peak: float = 3e-3
     lr_end: float = 3e-6
+    # Larger batches: lr_start, lr_peak and lr_end are tuned for a global batch (frames per
+    # step over all processes) of lr_reference_batch; "linear" multiplies them by
+    # global / reference, "sqrt" by its square root (the usual rule for Adam), "none" keeps
+    # them (learning_rates() says what a run uses; the log's first line shows it).
+    lr_scaling: Literal["none", "linear", "sqrt"] = "none"
+    lr_reference_batch: int = 2
     weight_decay: float = 0.0
     grad_clip_norm: float = 10.0  # 0 disables clipping
     ema_decay: float = 0.999
@@ -612,6 +618,13 @@ class TrainConfig:
     val_pictures: int = 4  # validation frames drawn in BEV with ground truth and predictions
     cpu_threads: int = 0  # torch intra-op threads on the CPU (0: torch's default)
 
+    def learning_rates(self, world_size: int = 1) -> tuple[float, float, float]:
+        """``(lr_start, lr_peak, lr_end)`` after ``lr_scaling`` for ``world_size`` processes
+        of ``batch_size`` frames each."""
+        ratio = self.batch_size * world_size / self.lr_reference_batch
+        factor = {"none": 1.0, "linear": ratio, "sqrt": ratio**0.5}[self.lr_scaling]
+        return self.lr_start * factor, self.lr_peak * factor, self.lr_end * factor
+
     def validate(self):
         if self.batch_size < 1 or self.epochs < 1:
             raise ValueError("batch_size and epochs must be positive")
@@ -621,6 +634,8 @@ class TrainConfig:
             raise ValueError("warmup_epochs and warmup_steps must be >= 0")
         for name in ("lr_start", "lr_peak", "lr_end"):
             _positive(name, getattr(self, name))
+        if self.lr_reference_batch < 1:
+            raise ValueError(f"lr_reference_batch must be positive, got {self.lr_reference_batch}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
         if self.grad_clip_norm < 0 or self.weight_decay < 0:

@@ -268,12 +268,13 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
         torch.backends.cudnn.benchmark = tc.cudnn_benchmark
     # The fused kernel on a GPU: one launch for every parameter's update instead of a few per
     # tensor. The CPU keeps torch's default implementation.
+    lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)
     optimizer = torch.optim.Adam(
-        model.parameters(), lr=tc.lr_peak, weight_decay=tc.weight_decay, fused=device.type == "cuda" or None
+        model.parameters(), lr=lr_peak, weight_decay=tc.weight_decay, fused=device.type == "cuda" or None
     )
     total = configured_steps(cfg, steps_per_epoch)
     warmup = tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch)
-    schedule = WarmupCosine(total, min(warmup, total - 1), tc.lr_start, tc.lr_peak, tc.lr_end)
+    schedule = WarmupCosine(total, min(warmup, total - 1), lr_start, lr_peak, lr_end)
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     max_seconds = tc.max_minutes * 60 if tc.max_minutes is not None else None
     budget = TimeBudget(max_seconds, total, tc.calibration_steps)
@@ -632,8 +633,16 @@ def start_run(
     if resume is not None:
         restore_state(state, cfg, resume.content)
     run = Run(cfg, dist, data, state, run_dir, RunLog(cfg, run_dir, state, dist, interactive), amp_dtype, clock)
+    tc = cfg.train
+    lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)
+    scaled = (
+        ""
+        if tc.lr_scaling == "none"
+        else f" ({tc.lr_scaling} scaling from a batch of {tc.lr_reference_batch} to {tc.batch_size * dist.world_size})"
+    )
     run.log.write(
-        f"run directory {run_dir}; device {dist.device}; autocast {amp_dtype or 'off'}; {dist.world_size} process(es)"
+        f"run directory {run_dir}; device {dist.device}; autocast {amp_dtype or 'off'}; {dist.world_size} process(es); "
+        f"learning rate {lr_start:.3g} -> {lr_peak:.3g} -> {lr_end:.3g}{scaled}"
     )
     if resume is not None:
         run.log.write(f"resumed from {resume.path} at step {state.step}")

@@ -7,6 +7,10 @@ import math
 import pytest
 import torch
 
+from pillar_od import training
+from pillar_od.config import load_config
+from pillar_od.configtools import ConfigError
+from pillar_od.distributed import DistInfo
 from pillar_od.schedule import TimeBudget, WarmupCosine, learning_rate
 
 START, PEAK, END = 3e-4, 3e-3, 3e-6
@@ -88,3 +92,28 @@ def test_the_budget_state_round_trips():
     assert other.fit(17) == budget.fit(17)
     other.restart_pace(17)
     assert other.pace_anchor == (8.5, 17)
+
+
+@pytest.mark.parametrize(
+    "scaling, batch, world, factor",
+    [("none", 8, 1, 1.0), ("linear", 8, 1, 4.0), ("sqrt", 8, 1, 2.0), ("linear", 2, 4, 4.0), ("sqrt", 1, 1, 0.5**0.5)],
+)
+def test_learning_rates_scale_with_the_global_batch(scaling, batch, world, factor):
+    """lr_start, lr_peak and lr_end are for a global batch of lr_reference_batch frames."""
+    cfg = load_config(
+        "synthetic_tiny", [f"train.lr_scaling={scaling}", f"train.batch_size={batch}", "train.lr_reference_batch=2"]
+    )
+    tc = cfg.train
+    want = [tc.lr_start * factor, tc.lr_peak * factor, tc.lr_end * factor]
+    assert tc.learning_rates(world) == pytest.approx(want, rel=1e-12)
+    if world == 1:  # what the optimizer runs: warm-up from the scaled start to the scaled peak
+        state = training.build_state(cfg, DistInfo(), 100, None)
+        assert state.optimizer.param_groups[0]["lr"] == pytest.approx(want[0], rel=1e-9)
+        assert (state.schedule.lr_start, state.schedule.lr_peak, state.schedule.lr_end) == pytest.approx(want)
+
+
+def test_a_bad_reference_batch_or_scaling_is_a_clear_error():
+    with pytest.raises(ConfigError, match="lr_reference_batch must be positive"):
+        load_config("synthetic_tiny", ["train.lr_reference_batch=0"])
+    with pytest.raises(ConfigError, match="lr_scaling"):
+        load_config("synthetic_tiny", ["train.lr_scaling=cubic"])
