@@ -599,9 +599,11 @@ class TrainConfig:
     # torch.compile of the dense networks (view CNNs, backbone, heads; PillarOD.compile_dense):
     # the first steps compile (a minute or more), later ones run fused kernels.
     compile: bool = False
-    # cuDNN picks the fastest convolution algorithm for each shape it meets (CUDA only): the
-    # canvases have fixed shapes, so the search runs once in the first steps.
-    cudnn_benchmark: bool = True
+    # cuDNN times its convolution algorithms for each shape it meets and keeps the fastest
+    # (CUDA only): the canvases have fixed shapes, so the search runs once in the first steps.
+    # Off by default until measured (docs/benchmarks.md): the choice may differ between
+    # runs, so two runs (or a run and its resumed piece) need not agree bit for bit.
+    cudnn_benchmark: bool = False
     seed: int = 0
     log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
     checkpoint_every: int = 1000  # steps between checkpoints (and always at the end)

@@ -266,9 +266,9 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
         model.compile_dense()  # after the EMA's copy: evaluation runs the average eagerly
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = tc.cudnn_benchmark
+    lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)
     # The fused kernel on a GPU: one launch for every parameter's update instead of a few per
     # tensor. The CPU keeps torch's default implementation.
-    lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)
     optimizer = torch.optim.Adam(
         model.parameters(), lr=lr_peak, weight_decay=tc.weight_decay, fused=device.type == "cuda" or None
     )
