@@ -633,8 +633,7 @@ def start_run(
     if resume is not None:
         restore_state(state, cfg, resume.content)
     run = Run(cfg, dist, data, state, run_dir, RunLog(cfg, run_dir, state, dist, interactive), amp_dtype, clock)
-    tc = cfg.train
-    lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)
+    tc, schedule = cfg.train, state.schedule
     scaled = (
         ""
         if tc.lr_scaling == "none"
@@ -642,7 +641,7 @@ def start_run(
     )
     run.log.write(
         f"run directory {run_dir}; device {dist.device}; autocast {amp_dtype or 'off'}; {dist.world_size} process(es); "
-        f"learning rate {lr_start:.3g} -> {lr_peak:.3g} -> {lr_end:.3g}{scaled}"
+        f"learning rate {schedule.lr_start:.3g} -> {schedule.lr_peak:.3g} -> {schedule.lr_end:.3g}{scaled}"
     )
     if resume is not None:
         run.log.write(f"resumed from {resume.path} at step {state.step}")

@@ -19,6 +19,7 @@ from pillar_od import training
 from pillar_od.checkpoint import load_checkpoint
 from pillar_od.config import load_config
 
+from .operators import FROM_HOST, OperatorLog
 from .tools import FAST_RUN, load_tool
 
 train = load_tool("train")
@@ -318,8 +319,6 @@ def test_a_training_step_builds_no_tensor_from_host_data(head):
     """After the first step (which fills the per-device caches of constants), a step creates
     no tensor from Python data (``aten::lift_fresh``): on a GPU each would be a host-to-device
     copy that stalls the host until the GPU has drained its queue."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from pillar_od.data.build import build_dataset
     from pillar_od.data.frame import collate
     from pillar_od.distributed import DistInfo
@@ -332,17 +331,9 @@ def test_a_training_step_builds_no_tensor_from_host_data(head):
     state.model.train()
     training.train_step(state, batch, cfg, torch.device("cpu"), None)
 
-    class CountLifts(TorchDispatchMode):
-        lifts = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if func is torch.ops.aten.lift_fresh.default:
-                CountLifts.lifts += 1
-            return func(*args, **(kwargs or {}))
-
-    with CountLifts():
+    with OperatorLog(FROM_HOST) as log:
         training.train_step(state, batch, cfg, torch.device("cpu"), None)
-    assert CountLifts.lifts == 0
+    assert log.found == []
 
 
 @pytest.mark.slow

@@ -69,12 +69,6 @@ def matmul_tflops(device: torch.device, dtype: torch.dtype) -> float:
     return 2 * n**3 / (ms * 1e-3) / 1e12
 
 
-def compile_dense(model: PillarOD) -> PillarOD:
-    """A copy whose dense networks (view CNNs, backbone, heads) run through torch.compile;
-    the point side (data-dependent sizes, custom ops) stays eager."""
-    return copy.deepcopy(model).compile_dense()
-
-
 def bench_preset(preset: str, args, device: torch.device) -> dict:
     cfg = load_config(preset, args.set)
     m = cfg.model
@@ -116,7 +110,7 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     rates = {}  # measured matrix rate per dtype, TFLOP/s
     variants = [("eager", lambda dtype: infer(model, dtype))]
     if args.compile:
-        compiled_model = compile_dense(model)
+        compiled_model = copy.deepcopy(model).compile_dense()  # the point side stays eager
         variants.append(("compiled", lambda dtype: infer(compiled_model, dtype)))
     if args.static:
         variants.append(("static", lambda dtype: static(dtype, cuda_graph=False)))

@@ -15,6 +15,7 @@ from pillar_od.inference import Detector
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.decode import PaddedDetections, nms_per_class, padded_nms_per_class
 
+from ..operators import FROM_HOST, READ_BACK, OperatorLog
 from ..ops.geometry_oracle import clustered_detections
 from .conftest import tiny_config
 from .scenes import make_frame
@@ -184,33 +185,11 @@ def test_point_mask_errors_name_the_problem():
         model(batch.points, batch.point_batch, 2, point_mask=torch.ones(n, dtype=torch.bool))
 
 
-# Operators that a CUDA graph cannot capture: a tensor made from Python data (a host-to-device
-# copy on CUDA, e.g. ``mask[index] = True``) and those whose result size or value the host
-# must read back (``nonzero``, ``.item()``, ...).
-UNCAPTURABLE = {
-    torch.ops.aten.lift_fresh.default,
-    torch.ops.aten.nonzero.default,
-    torch.ops.aten._local_scalar_dense.default,
-    torch.ops.aten.masked_select.default,
-    torch.ops.aten._unique2.default,
-    torch.ops.aten.unique_consecutive.default,
-}
-
-
-def bool_indexing(func, args) -> bool:
-    """``x[mask]`` with a boolean mask (a hidden ``nonzero``)."""
-    if func not in (torch.ops.aten.index.Tensor, torch.ops.aten.index_put_.default, torch.ops.aten.index_put.default):
-        return False
-    return any(t is not None and t.dtype == torch.bool for t in args[1])
-
-
 @pytest.mark.parametrize("head", sorted(HEAD_TYPES))
 def test_padded_path_has_no_operator_a_cuda_graph_cannot_capture(head, monkeypatch):
     """The static frame (masked forward and padded decoding), after a first call that fills
     the per-device constants, creates no tensor from Python data and reads nothing back to
     the host: on CUDA either breaks the graph capture, which the CPU cannot show itself."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from pillar_od.model import detector
 
     # The forward's check of point_batch's values reads them back, on the CPU only (on CUDA
@@ -226,18 +205,10 @@ def test_padded_path_has_no_operator_a_cuda_graph_cannot_capture(head, monkeypat
         with torch.no_grad():
             return task.predict_padded(model(points, point_batch, batch.batch_size, point_mask=mask))
 
-    class Uncapturable(TorchDispatchMode):
-        found: list[str] = []
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if func in UNCAPTURABLE or bool_indexing(func, args):
-                Uncapturable.found.append(str(func))
-            return func(*args, **(kwargs or {}))
-
     frame()
-    with Uncapturable():
+    with OperatorLog(FROM_HOST | READ_BACK, boolean_masks=True) as log:
         frame()
-    assert Uncapturable.found == []
+    assert log.found == []
 
 
 def test_detector_with_a_capacity_gives_the_default_detections():

@@ -14,6 +14,7 @@ from pillar_od.model.views import Grid
 from pillar_od.task import BoxCoder, ClassTable
 from pillar_od.task.point import assign_point_targets, grid_coordinates
 
+from ..operators import READ_BACK, OperatorLog
 from .test_pillar_targets import frames_with
 
 VEHICLE = (ClassConfig(name="vehicle", center_z=0.5),)
@@ -88,23 +89,11 @@ def test_grid_coordinates_put_a_cell_centre_at_half_cell_units():
 def test_targets_of_several_frames_read_back_only_the_positive_count():
     """The frames' boxes and ignore regions are sliced by the host's counts: the only value
     read back (one ``nonzero``, a GPU sync) is the list of foreground points."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    reads = []
-
-    class CountReads(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if func in (torch.ops.aten.nonzero.default, torch.ops.aten._local_scalar_dense.default):
-                reads.append(str(func))
-            elif func is torch.ops.aten.index.Tensor and any(t is not None and t.dtype == torch.bool for t in args[1]):
-                reads.append("boolean mask")
-            return func(*args, **(kwargs or {}))
-
     region = [[2.5, 0.0, 1.0, 1.0, 1.0, 0.1, 0.0]]
     batch = frames_with([BOX, BOX], box_batch=[0, 1], batch_size=2, ignore={1: region})
     points, point_batch = torch.tensor(POINTS + POINTS), torch.tensor([0] * 5 + [1] * 5)
     table = ClassTable(VEHICLE)
-    with CountReads():
+    with OperatorLog(READ_BACK, boolean_masks=True) as log:
         t = assign_point_targets(batch, points, point_batch, table, BoxCoder(table.priors, "sincos"))
     assert t.positive_index.tolist() == [0, 1, 5, 6] and t.cls_weight.tolist() == [1] * 7 + [0, 1, 1]
-    assert reads == ["aten.nonzero.default"]
+    assert log.found == ["aten.nonzero.default"]
