@@ -58,3 +58,27 @@ def test_decay_zero_follows_the_model_and_bad_decays_are_refused():
     for decay in (1.0, -0.1):
         with pytest.raises(ValueError, match="decay must lie in"):
             ModelEMA(model, decay)
+
+
+def test_updates_read_the_models_current_tensors_after_they_are_replaced():
+    # The average remembers where each entry lives, not the tensor: Module.to replaces buffer
+    # objects (and a parameter's data), and the next update must read the new ones.
+    model = model_filled_with(1.0)
+    ema = ModelEMA(model, 0.5)
+    ema.update(model)  # builds the per-model table
+    model.to(torch.float64)  # new buffer objects, new parameter data, another dtype
+    with torch.no_grad():
+        for tensor in model.state_dict().values():
+            if tensor.dtype.is_floating_point:
+                tensor.fill_(3.0)
+    ema.module.to(torch.float64)  # the average's own tensors are replaced the same way
+    ema.update(model)
+    for name, value in ema.state_dict().items():
+        if value.dtype.is_floating_point:
+            assert value.dtype == torch.float64 and torch.equal(value, torch.full_like(value, 2.0)), name
+
+
+def test_an_update_from_another_architecture_is_refused():
+    ema = ModelEMA(model_filled_with(1.0), 0.5)
+    with pytest.raises(ValueError, match="state-dict entries differ"):
+        ema.update(nn.Sequential(nn.Linear(3, 4)))
