@@ -21,6 +21,7 @@ def test_bench_decoration_on_the_cpu(tmp_path, capsys):
         "decoration release (46)",
         "pillar_statistics bev",
         "pillar_statistics cyv",
+        "decoration stage (static)",
     }
     assert all(r["ours_ms"] > 0 and r["peer_ms"] > 0 and r["bytes_moved"] > 0 for r in cases.values())
     assert result["rows"] and result["copy_gbps"] is None  # no floor without a GPU

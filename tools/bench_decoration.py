@@ -14,7 +14,13 @@ Rows:
   view) against the chain of index_add_ / gather / stack ops it replaced;
 - ``decoration release``: the release's 46 features through the fused op, and the same
   features with the op's pure-torch reference;
-- ``pillar_statistics <view>``: the op alone, against its reference.
+- ``pillar_statistics <view>``: the op alone, against its reference;
+- ``decoration stage (graph)`` (CUDA; ``(static)`` on the CPU): the model's whole decoration
+  stage as the static-shape frame runs it (range mask, every view's projection, the
+  decoration), replayed as one CUDA graph, against the same stage of the eager frame
+  (the crop to the range, a host synchronisation, then projection and decoration). This is
+  the stage that issue 14's 0.3 ms target is about; inside the full frame's graph the
+  stages cannot be timed apart.
 
 The floor is each input read once and each output written once, over the measured
 device-to-device copy bandwidth (CUDA only). Times are medians after warm-up (CUDA events
@@ -33,6 +39,7 @@ import pillar_ext
 from pillar_ext.reference import pillar_statistics_reference
 from pillar_od.config import ModelConfig, load_config
 from pillar_od.model import decoration as decoration_module
+from pillar_od.model import PillarOD
 from pillar_od.model.decoration import PointDecoration
 from pillar_od.model.views import build_views
 from pillar_od.profiling import copy_bandwidth_gbps, device_description, median_ms, print_bench_header
@@ -176,7 +183,55 @@ def run(device, num_points: int, sets: int, warmup: int, reps: int) -> tuple[lis
             "reference (torch index_add_)",
             n * (3 * 4 + 8 + 13 * 4),
         )
+    rows.append(stage_row(device, compact, frames, sets, warmup, reps, bandwidth, stage_in + n * ours_compact.width * 4))
     return rows, bandwidth
+
+
+def stage_row(device, config: ModelConfig, frames, sets, warmup, reps, bandwidth, bytes_moved) -> Row:
+    """The decoration stage of the static frame (a CUDA graph on the GPU) against the eager
+    frame's (see the module docstring); both are PillarOD's own code."""
+    model = PillarOD(config).to(device).eval()
+
+    def eager(points, batch):
+        kept = torch.nonzero(model.in_range(points)).squeeze(1)
+        points, batch = points[kept], batch[kept]
+        _, _, named = model._project(points[:, :3])
+        return model.decoration(points, batch, 1, named)
+
+    def static(points, batch):
+        keep = model.in_range(points)
+        _, _, named = model._project(points[:, :3], keep)
+        return model.decoration(points, batch, 1, named), keep
+
+    points, batch = frames[0][0], frames[0][1]
+    features, keep = static(points, batch)  # also creates the per-device constants before any capture
+    torch.testing.assert_close(features[keep], eager(points, batch), rtol=1e-5, atol=1e-5)
+    if device.type == "cuda":
+        buffer, batch_buffer = points.clone(), batch.clone()
+        graph = torch.cuda.CUDAGraph()
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):  # warm-up off the default stream, as capture wants
+            static(buffer, batch_buffer)
+        torch.cuda.current_stream().wait_stream(stream)
+        with torch.cuda.graph(graph):
+            static(buffer, batch_buffer)
+
+        def ours(k):
+            buffer.copy_(frames[k][0])
+            graph.replay()
+
+        case = "decoration stage (graph)"
+    else:
+
+        def ours(k):
+            return static(frames[k][0], frames[k][1])
+
+        case = "decoration stage (static)"
+    ours_ms = median_ms(ours, device, sets, warmup, reps)
+    peer_ms = median_ms(lambda k: eager(frames[k][0], frames[k][1]), device, sets, warmup, reps)
+    floor = bytes_moved / (bandwidth * 1e9) * 1e3 if bandwidth else None
+    return Row(case, ours_ms, peer_ms, "eager stage (crop + sync)", peer_ms / ours_ms, floor, bytes_moved)
 
 
 def main(argv=None) -> dict:
