@@ -52,7 +52,9 @@ class ModelEMA:
         if self._pairs_for is not model:
             keys = list(model.state_dict())
             if keys != list(self.module.state_dict()):
-                raise ValueError("model: its state-dict entries differ from the average's (not the model this EMA copied?)")
+                raise ValueError(
+                    "model: its state-dict entries differ from the average's (not the model this EMA copied?)"
+                )
             self._pairs_cache = [(_owner(self.module, key), _owner(model, key)) for key in keys]
             self._pairs_for = model
         return self._pairs_cache

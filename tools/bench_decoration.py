@@ -38,8 +38,8 @@ import torch
 import pillar_ext
 from pillar_ext.reference import pillar_statistics_reference
 from pillar_od.config import ModelConfig, load_config
-from pillar_od.model import decoration as decoration_module
 from pillar_od.model import PillarOD
+from pillar_od.model import decoration as decoration_module
 from pillar_od.model.decoration import PointDecoration
 from pillar_od.model.views import build_views
 from pillar_od.profiling import copy_bandwidth_gbps, device_description, median_ms, print_bench_header
@@ -183,7 +183,9 @@ def run(device, num_points: int, sets: int, warmup: int, reps: int) -> tuple[lis
             "reference (torch index_add_)",
             n * (3 * 4 + 8 + 13 * 4),
         )
-    rows.append(stage_row(device, compact, frames, sets, warmup, reps, bandwidth, stage_in + n * ours_compact.width * 4))
+    rows.append(
+        stage_row(device, compact, frames, sets, warmup, reps, bandwidth, stage_in + n * ours_compact.width * 4)
+    )
     return rows, bandwidth
 
 
