@@ -27,7 +27,7 @@ from .decoration import PointDecoration
 from .layers import PointMLP, init_he_uniform, set_batch_norm
 from .pointnet import CanvasMax, gather_from_canvas, scatter_to_canvas
 from .view_net import ViewNet
-from .views import BevView, Projection, build_views
+from .views import BevView, Projection, View, build_views
 
 
 def check_point_chunk(point_chunk: int | None) -> int | None:
@@ -113,12 +113,13 @@ class PillarOD(nn.Module):
         self.heads.compile(**options)
         return self
 
-    def in_range(self, points: torch.Tensor) -> torch.Tensor:
+    def in_range(self, points: torch.Tensor, canvas: Projection | None = None) -> torch.Tensor:
         """``[N]`` bool: the point lies over the BEV grid and within the z range of at least
         one view (``model.grid.z_range`` when no view is used); each view then sees only the
-        points of its own range, and the backbone's canvas all kept points."""
+        points of its own range, and the backbone's canvas all kept points. ``canvas``: the
+        points' projection onto the backbone's canvas, when the caller has it already."""
         ranges = [view.z_range for view in self.views] or [self.config.grid.z_range]
-        keep = self.bev.project(points[:, :3]).valid
+        keep = (canvas if canvas is not None else self.bev.project(points[:, :3])).valid
         bounds = [r for r in ranges if r is not None]
         if len(bounds) < len(ranges):
             return keep
@@ -173,14 +174,18 @@ class PillarOD(nn.Module):
 
         with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
             points = points.float()
+            # Every point's cell of the backbone's canvas, made once: the crop, the canvas
+            # and the BEV view (the same grid, limited in z) all use it.
+            on_canvas = self.bev.project(points[:, :3])
             keep = None
             if point_mask is None:
-                kept = torch.nonzero(self.in_range(points)).squeeze(1)  # one read-back for both tensors
+                kept = torch.nonzero(self.in_range(points, on_canvas)).squeeze(1)  # one read-back for all three
                 points, point_batch = points[kept], point_batch[kept]
+                on_canvas = Projection(coords=on_canvas.coords[kept], cell=on_canvas.cell[kept])
             else:
-                keep = point_mask & self.in_range(points)
+                keep = point_mask & self.in_range(points, on_canvas)
             xyz = points[:, :3]
-            projections, bev, named = self._project(xyz, keep)
+            projections, bev, named = self._project(xyz, keep, on_canvas)
             decorated = self.decoration(points, point_batch, batch_size, named)
 
         with timer.section("point_mlps"):
@@ -209,18 +214,27 @@ class PillarOD(nn.Module):
             return self.heads(features, HeadInputs(self.output_grid, xyz, point_batch, batch_size, keep))
 
     def _project(
-        self, xyz: torch.Tensor, keep: torch.Tensor | None = None
+        self, xyz: torch.Tensor, keep: torch.Tensor | None = None, canvas: Projection | None = None
     ) -> tuple[list[Projection], Projection, dict[str, Projection]]:
         """Points ``xyz [N, 3]`` in every view: ``(the views' projections, the backbone
         canvas's, the projections by name for the decoration)``; with ``keep [N]`` (bool,
-        the static-shape forward) the other points are off every grid."""
-        projections = [_only(view.project(xyz), keep) for view in self.views]
-        bev = _only(self.bev.project(xyz), keep)
+        the static-shape forward) the other points are off every grid. ``canvas``: the
+        points' projection onto the backbone's canvas, if made already."""
+        if canvas is None:
+            canvas = self.bev.project(xyz)
+        projections = [_only(self._project_view(view, xyz, canvas), keep) for view in self.views]
+        bev = _only(canvas, keep)
         named = {"bev": bev, **{v.name: p for v, p in zip(self.views, projections)}}
         if keep is not None:
             # The decoration projects the views it lacks itself: hand it masked ones.
             named.update({v.name: _only(v.project(xyz), keep) for v in self.decoration.views if v.name not in named})
         return projections, bev, named
+
+    def _project_view(self, view: View, xyz: torch.Tensor, canvas: Projection) -> Projection:
+        """One view's projection; the BEV view on the canvas's grid reuses the canvas's."""
+        if isinstance(view, BevView) and view.grid == self.bev.grid:
+            return view.project(xyz, unlimited=canvas)
+        return view.project(xyz)
 
     def _gather(self, features: torch.Tensor, projection: Projection, point_batch: torch.Tensor) -> torch.Tensor:
         """``[N, C]`` one view's CNN output at its points (zero off the grid)."""

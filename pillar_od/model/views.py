@@ -147,8 +147,11 @@ class BevView(View):
     def view_coordinates(self, xyz):
         return xyz[:, :2]
 
-    def project(self, xyz: torch.Tensor) -> Projection:
-        projection = super().project(xyz)
+    def project(self, xyz: torch.Tensor, unlimited: Projection | None = None) -> Projection:
+        """As :meth:`View.project`; ``unlimited``: the same points' projection onto this grid
+        without the z limit (the backbone canvas's, which the model has made already),
+        reused instead of projecting again."""
+        projection = unlimited if unlimited is not None else super().project(xyz)
         if self.z_range is None:
             return projection
         z = xyz[:, 2]

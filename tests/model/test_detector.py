@@ -171,6 +171,29 @@ def test_points_above_the_bev_range_reach_the_cylindrical_view():
         assert (not torch.equal(a.cls_logits, b.cls_logits)) == changes, views
 
 
+@pytest.mark.parametrize("views", [["bev", "cyv"], ["cyv", "bev"], ["bev", "xz"], ["spv"]])
+def test_the_views_reusing_the_canvas_projection_project_as_they_would_alone(views):
+    """The forward projects every point onto the backbone's canvas once and the BEV view
+    reuses it (limited to its z range); each view's projection must equal the view's own,
+    z limit included: a point above the BEV z range but inside the cylindrical one is kept
+    by the crop and must still be off the BEV view's grid."""
+    tall = ["model.grid.z_range=[-2, 4]", "model.cylindrical.z_range=[-2, 8]"]
+    model = PillarOD(tiny_config(None, tall + [f"model.views={views}"]).model)
+    xyz = make_frame(0).points[:, :3]
+    xyz = torch.cat([xyz, torch.tensor([[5.0, 1.0, 6.0], [2.0, -3.0, -1.0]])])
+    keep = torch.rand(xyz.shape[0], generator=torch.Generator().manual_seed(0)) < 0.7
+    for mask in (None, keep):
+        projections, canvas, _ = model._project(xyz, mask)
+        for view, projection in zip(model.views, projections):
+            alone = view.project(xyz)
+            cell = alone.cell if mask is None else torch.where(mask, alone.cell, -1)
+            assert torch.equal(projection.coords, alone.coords) and torch.equal(projection.cell, cell), view.name
+        own = model.bev.project(xyz)
+        assert torch.equal(canvas.cell, own.cell if mask is None else torch.where(mask, own.cell, -1))
+    if "bev" in views:  # the point at z = 6 m: kept for the cylindrical view, off the BEV view
+        assert model._project(xyz)[0][views.index("bev")].cell[-2] == -1
+
+
 @pytest.mark.slow
 def test_compiled_dense_networks_compute_what_the_eager_ones_do():
     """``PillarOD.compile_dense`` (``train.compile``) in float64, where rounding cannot hide
