@@ -60,6 +60,7 @@ TORCH_LIBRARY(pillar_ext, m) {
       "str iou_type, int max_output=-1) -> Tensor");
   // The same greedy pass with a static result shape: keep [N] int64, the kept indices first
   // and -1 after them. Nothing is read back to the host (CUDA graphs, fixed-shape decoding).
+  // Rows with a negative score are padding: never kept, suppressing nothing, no IoU computed.
   m.def(
       "nms_rotated_padded(Tensor boxes, Tensor scores, Tensor? labels, float iou_threshold, "
       "str iou_type, int max_output=-1) -> Tensor");

@@ -5,6 +5,8 @@
 // than the threshold; the IoU of a pair is computed only when both are alive, and the pass
 // stops at max_output kept boxes. The IoU is the shared geometry of box_geometry.h and the
 // comparison is `double(iou) > iou_threshold`, as on CUDA, so both devices keep the same boxes.
+// nms_rotated_padded treats rows with a negative score as padding: they sort last and the
+// pass stops before them.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
@@ -54,9 +56,10 @@ std::vector<int64_t> greedy_nms(const T* sorted_boxes, const int64_t* sorted_lab
   return kept;
 }
 
-at::Tensor nms_rotated_cpu(const at::Tensor& boxes, const at::Tensor& scores,
-                           const c10::optional<at::Tensor>& labels, double iou_threshold,
-                           c10::string_view iou_type, int64_t max_output) {
+// The kept indices; padded: of the live rows only (see the top of the file).
+at::Tensor nms_rotated_impl(const at::Tensor& boxes, const at::Tensor& scores,
+                            const c10::optional<at::Tensor>& labels, double iou_threshold,
+                            c10::string_view iou_type, int64_t max_output, bool padded) {
   check_nms_args(boxes, scores, labels, iou_threshold, max_output, c10::DeviceType::CPU);
   const geometry::IouType type = parse_iou_type(std::string(iou_type));
   const int64_t n = boxes.size(0);
@@ -68,12 +71,14 @@ at::Tensor nms_rotated_cpu(const at::Tensor& boxes, const at::Tensor& scores,
   const at::Tensor sorted_boxes = boxes.index_select(0, order).contiguous();
   at::Tensor sorted_labels;
   if (labels.has_value()) sorted_labels = labels->index_select(0, order).contiguous();
+  // Live rows (score not negative; NaN sorts first, so it is live) come first in the order.
+  const int64_t live = padded ? scores.lt(0).logical_not().sum().item<int64_t>() : n;
 
   std::vector<int64_t> kept;
   AT_DISPATCH_FLOATING_TYPES(boxes.scalar_type(), "nms_rotated_cpu", [&] {
     kept = greedy_nms<scalar_t>(sorted_boxes.data_ptr<scalar_t>(),
-                                labels.has_value() ? sorted_labels.data_ptr<int64_t>() : nullptr, n,
-                                type, iou_threshold, max_output);
+                                labels.has_value() ? sorted_labels.data_ptr<int64_t>() : nullptr,
+                                live, type, iou_threshold, max_output);
   });
   const int64_t count = static_cast<int64_t>(kept.size());
   at::Tensor positions = at::empty({count}, index_options);
@@ -81,12 +86,18 @@ at::Tensor nms_rotated_cpu(const at::Tensor& boxes, const at::Tensor& scores,
   return order.index_select(0, positions);
 }
 
-// nms_rotated's result in an [N] buffer, -1 after the kept indices (the CUDA kernel's shape).
+at::Tensor nms_rotated_cpu(const at::Tensor& boxes, const at::Tensor& scores,
+                           const c10::optional<at::Tensor>& labels, double iou_threshold,
+                           c10::string_view iou_type, int64_t max_output) {
+  return nms_rotated_impl(boxes, scores, labels, iou_threshold, iou_type, max_output, false);
+}
+
+// The kept indices of the live rows in an [N] buffer, -1 after them (the CUDA kernel's shape).
 at::Tensor nms_rotated_padded_cpu(const at::Tensor& boxes, const at::Tensor& scores,
                                   const c10::optional<at::Tensor>& labels, double iou_threshold,
                                   c10::string_view iou_type, int64_t max_output) {
-  const at::Tensor keep = nms_rotated_cpu(boxes, scores, labels, iou_threshold, iou_type,
-                                          max_output);
+  const at::Tensor keep = nms_rotated_impl(boxes, scores, labels, iou_threshold, iou_type,
+                                           max_output, true);
   at::Tensor padded = at::full({boxes.size(0)}, -1, keep.options());
   padded.narrow(0, 0, keep.size(0)).copy_(keep);
   return padded;

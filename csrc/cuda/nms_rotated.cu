@@ -12,6 +12,9 @@
 //      thread). It writes the kept indices and their count.
 //   4. Only the count is copied to the host, to size the result; nms_rotated_padded skips
 //      that copy and returns the whole [N] buffer, -1 after the kept indices.
+// nms_rotated_padded treats rows with a negative score as padding: they sort last, so the
+// live rows are a prefix of the sorted order whose length (counted on the device) both
+// kernels read; the mask kernel skips every tile beyond it and the greedy pass stops there.
 // The IoU is the shared geometry of box_geometry.h, compared as `double(iou) > threshold`,
 // exactly as on the CPU, so both devices keep the same boxes.
 #include <ATen/ATen.h>
@@ -42,7 +45,8 @@ constexpr int64_t kMaxColumnBlocks = 5632;
 template <typename T>
 __global__ void nms_mask_kernel(const T* __restrict__ boxes, const int64_t* __restrict__ labels,
                                 int64_t n, int64_t col_blocks, geometry::IouType type,
-                                double iou_threshold, uint64_t* __restrict__ mask) {
+                                double iou_threshold, const int64_t* __restrict__ live,
+                                uint64_t* __restrict__ mask) {
   const int64_t row_block = blockIdx.y, col_block = blockIdx.x;
   if (col_block < row_block) return;  // lower triangle: never read
   const int64_t row_start = row_block * kBlockBoxes, col_start = col_block * kBlockBoxes;
@@ -60,6 +64,12 @@ __global__ void nms_mask_kernel(const T* __restrict__ boxes, const int64_t* __re
   if (t >= rows) return;
 
   const int64_t i = row_start + t;
+  if (live != nullptr && (row_start >= *live || col_start >= *live)) {
+    // A tile of padding rows or columns: what it would say matters to no live box. Written
+    // as zeros all the same, so that the greedy pass never reads unset memory.
+    mask[i * col_blocks + col_block] = 0;
+    return;
+  }
   const geometry::Box<T> box = geometry::load_box(boxes + 7 * i);
   const int64_t label = labels ? labels[i] : 0;
   uint64_t bits = 0;
@@ -72,6 +82,7 @@ __global__ void nms_mask_kernel(const T* __restrict__ boxes, const int64_t* __re
 }
 
 __global__ void nms_resolve_kernel(const uint64_t* __restrict__ mask, int64_t n, int64_t col_blocks,
+                                   const int64_t* __restrict__ live,
                                    const int64_t* __restrict__ order, int64_t max_output,
                                    int64_t* __restrict__ keep, int64_t* __restrict__ count) {
   // removed[c], bit r: box 64 c + r (sorted order) is suppressed. unsigned long long for
@@ -86,10 +97,13 @@ __global__ void nms_resolve_kernel(const uint64_t* __restrict__ mask, int64_t n,
   for (int64_t c = t; c < col_blocks; c += blockDim.x) removed[c] = 0;
   if (t == 0) kept = 0;
   __syncthreads();
+  // Padded: the greedy pass ends at the first padding row (the same value for every thread).
+  const int64_t end = live != nullptr ? min(*live, n) : n;
 
   for (int64_t b = 0; b < col_blocks; ++b) {
     const int64_t start = b * kBlockBoxes;
-    const int rows = static_cast<int>(min(static_cast<int64_t>(kBlockBoxes), n - start));
+    if (start >= end) break;
+    const int rows = static_cast<int>(min(static_cast<int64_t>(kBlockBoxes), end - start));
     if (t < rows) {
       diagonal[t] = mask[(start + t) * col_blocks + b];
       block_order[t] = order[start + t];
@@ -147,6 +161,11 @@ at::Tensor nms_rotated_impl(const at::Tensor& boxes, const at::Tensor& scores,
 
   const at::Tensor order = std::get<1>(
       scores.sort(/*stable=*/true, /*dim=*/0, /*descending=*/true));
+  // Padded: the number of live rows (score not negative; NaN sorts first, so it is live),
+  // counted on the device.
+  at::Tensor live;
+  if (padded) live = scores.lt(0).logical_not().sum().to(at::kLong);
+  const int64_t* live_ptr = padded ? live.data_ptr<int64_t>() : nullptr;
   const at::Tensor sorted_boxes = boxes.index_select(0, order).contiguous();
   at::Tensor sorted_labels;
   if (labels.has_value()) sorted_labels = labels->index_select(0, order).contiguous();
@@ -163,12 +182,12 @@ at::Tensor nms_rotated_impl(const at::Tensor& boxes, const at::Tensor& scores,
   AT_DISPATCH_FLOATING_TYPES(boxes.scalar_type(), "nms_rotated_cuda", [&] {
     nms_mask_kernel<scalar_t><<<grid, kBlockBoxes, 0, stream>>>(sorted_boxes.data_ptr<scalar_t>(),
                                                                 labels_ptr, n, col_blocks, type,
-                                                                iou_threshold, mask_ptr);
+                                                                iou_threshold, live_ptr, mask_ptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   nms_resolve_kernel<<<1, kResolveThreads, col_blocks * sizeof(unsigned long long), stream>>>(
-      mask_ptr, n, col_blocks, order.data_ptr<int64_t>(), max_output, keep.data_ptr<int64_t>(),
-      count.data_ptr<int64_t>());
+      mask_ptr, n, col_blocks, live_ptr, order.data_ptr<int64_t>(), max_output,
+      keep.data_ptr<int64_t>(), count.data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   if (padded) return keep;
   // The one host synchronisation: the number of kept boxes sizes the result.

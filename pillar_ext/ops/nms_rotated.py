@@ -69,6 +69,9 @@ def nms_rotated(
         padded: return a result of static shape ``[N]``: the kept indices first, then -1.
             Nothing is read back to the host (on CUDA the kept count stays on the device),
             so the call can be captured in a CUDA graph and traced with static shapes.
+            Rows with a negative score are then padding: never kept and suppressing
+            nothing, and no IoU of theirs is computed (NaN is not negative). A caller with
+            a fixed number of candidate slots marks the empty ones with score -1.
 
     Returns:
         ``keep``: int64 indices into ``boxes``, in decreasing score order, on the input

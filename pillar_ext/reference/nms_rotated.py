@@ -22,11 +22,16 @@ def nms_rotated_reference(
     ``max_output`` kept boxes. Returns the kept indices (int64, on the input device) in
     visiting order; with ``padded``, in an ``[N]`` tensor with -1 after them.
 
+    With ``padded``, rows with a negative score are padding: never kept, suppressing
+    nothing (NaN is not negative).
+
     Each kept box is compared with the later boxes still alive, in float64 (the IoU of the
     reference :func:`box_iou_reference`) and against the threshold as a float64 number.
     """
     if padded:
-        kept = nms_rotated_reference(boxes, scores, iou_threshold, iou_type, labels, max_output)
+        live = torch.nonzero(~(scores < 0)).flatten()
+        sub_labels = None if labels is None else labels[live]
+        kept = live[nms_rotated_reference(boxes[live], scores[live], iou_threshold, iou_type, sub_labels, max_output)]
         out = torch.full((boxes.shape[0],), -1, dtype=torch.int64, device=boxes.device)
         out[: kept.numel()] = kept
         return out

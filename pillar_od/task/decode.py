@@ -142,14 +142,12 @@ def padded_nms_per_class(
     count [])``, ``M = min(max_boxes, T)``, the first ``count`` rows real.
 
     The same boxes as :func:`nms_per_class` on the valid rows: each class's NMS runs over all
-    T candidates with the scores of the other rows (other classes, invalid) set to -1, below
-    every real score, so the greedy pass visits the class's own rows first, in the order
-    :func:`nms_per_class` visits them, and the other rows can suppress none of them. It
-    stops at ``max_boxes`` kept rows like :func:`nms_per_class`; when the class has fewer,
-    the pass goes on into the other rows, whose slots are then dropped. That bound keeps the
-    CPU kernel's lazy pass at ``max_boxes x T`` pair tests even when few candidates are
-    valid. Equal scores are ordered as :func:`nms_per_class` orders them: class first, then
-    candidate order.
+    T candidates with the scores of the other rows (other classes, invalid) set to -1, which
+    the padded op treats as padding: the greedy pass visits the class's own rows only, in
+    the order :func:`nms_per_class` visits them, computes no IoU of the others (on CUDA its
+    mask skips their tiles), and stops at ``max_boxes`` kept rows like
+    :func:`nms_per_class`. Equal scores are ordered as :func:`nms_per_class` orders them:
+    class first, then candidate order.
     """
     t = boxes.shape[0]
     fusion_iou = config.box_fusion_iou

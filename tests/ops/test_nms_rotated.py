@@ -213,6 +213,39 @@ def test_padded_edges_no_boxes_one_box_all_suppressed(impl):
     assert impl(same, torch.linspace(0.1, 0.5, 5), 0.5, "bev").tolist() == [4, -1, -1, -1, -1]
 
 
+@pytest.mark.parametrize("impl", PADDED_IMPLEMENTATIONS)
+@pytest.mark.parametrize("with_labels", [False, True])
+@pytest.mark.parametrize("max_output", [None, 3])
+def test_padded_rows_with_negative_scores_are_padding(impl, with_labels, max_output):
+    """Negative scores mark empty slots: the result is the unpadded NMS of the other rows,
+    mapped back to their indices; a padding row neither survives nor suppresses, even one
+    that overlaps a live box exactly (its IoU would pass any threshold)."""
+    boxes, scores, labels = scene(19, objects=8, per_object=9)
+    labels = labels if with_labels else None
+    padding = torch.rand(len(boxes), generator=gen(40)) < 0.5
+    padding[0] = False
+    scores = torch.where(padding, -torch.rand(len(boxes), generator=gen(41)) - 1e-3, scores)
+    twin = int(torch.nonzero(padding)[0])
+    boxes = boxes.clone()
+    boxes[twin] = boxes[0]  # a padding copy of a live box
+    if labels is not None:
+        labels = labels.clone()
+        labels[twin] = labels[0]
+    live = torch.nonzero(~padding).flatten()
+    sub_labels = None if labels is None else labels[live]
+    want = live[reference_nms(boxes[live], scores[live], 0.4, "3d", sub_labels)]
+    want = want[: max_output if max_output is not None else None]
+    got = impl(boxes, scores, 0.4, "3d", labels, max_output)
+    assert got.shape == (len(boxes),)
+    assert got[: len(want)].tolist() == want.tolist() and (got[len(want) :] == -1).all()
+    assert 0 in want.tolist() and twin not in got.tolist()
+    # Every row padding: nothing kept. NaN is not negative: it stays (and sorts first).
+    assert (impl(boxes, -scores.abs() - 1, 0.4, "3d", labels) == -1).all()
+    nan = scores.clone()
+    nan[twin] = float("nan")
+    assert impl(boxes, nan, 0.4, "3d", labels)[0] == twin
+
+
 def test_padded_public_functions():
     boxes, scores, labels = scene(16, objects=6, per_object=6)
     keep = pillar_ext.batched_nms_rotated(boxes, scores, labels, 0.4, max_output=9)
@@ -346,12 +379,16 @@ def test_cuda_matches_cpu_kernel_exactly(iou_type, with_labels, dtype):
             )
             assert cuda.device.type == "cuda" and cuda.dtype == torch.int64
             assert torch.equal(cuda.cpu(), cpu), (n, threshold)
-            for limit in (None, 0, 50):
-                args = (threshold, iou_type, None if labels is None else labels[:n], limit)
-                cpu_padded = padded_kernel_nms(boxes[:n], scores[:n], *args)
-                cuda_args = (threshold, iou_type, None if labels is None else labels[:n].cuda(), limit)
-                cuda_padded = padded_kernel_nms(boxes[:n].cuda(), scores[:n].cuda(), *cuda_args)
-                assert torch.equal(cuda_padded.cpu(), cpu_padded), (n, threshold, limit)
+            # Padded, also with padding rows (negative scores: 0, 30 or 97% of them, so
+            # that the live prefix ends inside and at the edges of the 64-box tiles).
+            for padding in (0.0, 0.3, 0.97):
+                marked = torch.where(torch.rand(n, generator=gen(n)) < padding, -1.0, scores[:n])
+                for limit in (None, 0, 50):
+                    args = (threshold, iou_type, None if labels is None else labels[:n], limit)
+                    cpu_padded = padded_kernel_nms(boxes[:n], marked, *args)
+                    cuda_args = (threshold, iou_type, None if labels is None else labels[:n].cuda(), limit)
+                    cuda_padded = padded_kernel_nms(boxes[:n].cuda(), marked.cuda(), *cuda_args)
+                    assert torch.equal(cuda_padded.cpu(), cpu_padded), (n, threshold, limit, padding)
 
 
 @pytest.mark.cuda
