@@ -38,8 +38,9 @@ a warning.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -51,6 +52,8 @@ from .model import PillarOD
 from .model.detector import check_point_chunk
 from .task import Detections, DetectionTask, build_task
 from .task.decode import PaddedDetections
+
+T = TypeVar("T")
 
 # Rows per pass of the input checks (finite, in range, feature mapping): bounds their
 # temporaries to a few tens of MB whatever the cloud's size.
@@ -127,8 +130,6 @@ class StaticFrames:
         return self.task.predict_padded(output)
 
     def _capture(self) -> None:
-        # Warm-up runs on a side stream first (lazy initialisations, the constants cached per
-        # device, cuBLAS workspaces), as torch.cuda.graphs asks; then one captured run.
         # Autocast's cache of cast weights is off meanwhile: a capture that read a cached cast
         # would not record the cast, and the replay would read the cache's memory after the
         # caller's autocast region freed it. With the cache off the casts are in the graph.
@@ -137,16 +138,8 @@ class StaticFrames:
         autocast = torch.autocast(
             device.type, dtype=torch.get_autocast_dtype(device.type), enabled=enabled, cache_enabled=False
         )
-        current = torch.cuda.current_stream(device)
-        side = torch.cuda.Stream(device)
-        side.wait_stream(current)
-        with torch.cuda.stream(side), autocast:
-            for _ in range(2):
-                self._run()
-        current.wait_stream(side)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph), autocast:
-            self.output = self._run()
+        with autocast:
+            self.graph, self.output = capture_cuda_graph(self._run, device)
 
     @torch.no_grad()
     def __call__(self, clouds: list[torch.Tensor]) -> PaddedDetections:
@@ -168,6 +161,24 @@ class StaticFrames:
         assert self.graph is not None and self.output is not None
         self.graph.replay()
         return self.output
+
+
+def capture_cuda_graph(run: Callable[[], T], device: torch.device, warmups: int = 2) -> tuple[torch.cuda.CUDAGraph, T]:
+    """``run()`` captured as a CUDA graph on ``device``; returns ``(graph, the captured run's
+    output)``, whose tensors each ``graph.replay()`` refills. ``warmups`` runs go first on a
+    side stream (lazy initialisations, the constants cached per device, cuBLAS workspaces),
+    as torch.cuda.graphs asks. An autocast region around the call applies to all runs."""
+    current = torch.cuda.current_stream(device)
+    side = torch.cuda.Stream(device)
+    side.wait_stream(current)
+    with torch.cuda.stream(side):
+        for _ in range(warmups):
+            run()
+    current.wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        output = run()
+    return graph, output
 
 
 def check_capacity(capacity: int | None, cuda_graph: bool, compile_frame: bool, device: torch.device) -> int | None:

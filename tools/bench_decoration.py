@@ -38,6 +38,7 @@ import torch
 import pillar_ext
 from pillar_ext.reference import pillar_statistics_reference
 from pillar_od.config import ModelConfig, load_config
+from pillar_od.inference import capture_cuda_graph
 from pillar_od.model import PillarOD
 from pillar_od.model import decoration as decoration_module
 from pillar_od.model.decoration import PointDecoration
@@ -195,29 +196,18 @@ def stage_row(device, config: ModelConfig, frames, sets, warmup, reps, bandwidth
     model = PillarOD(config).to(device).eval()
 
     def eager(points, batch):
-        kept = torch.nonzero(model.in_range(points)).squeeze(1)
-        points, batch = points[kept], batch[kept]
-        _, _, named = model._project(points[:, :3])
-        return model.decoration(points, batch, 1, named)
+        return model.decoration_stage(points, batch, 1).decorated
 
     def static(points, batch):
-        keep = model.in_range(points)
-        _, _, named = model._project(points[:, :3], keep)
-        return model.decoration(points, batch, 1, named), keep
+        stage = model.decoration_stage(points, batch, 1, torch.ones_like(batch, dtype=torch.bool))
+        return stage.decorated, stage.keep
 
     points, batch = frames[0][0], frames[0][1]
     features, keep = static(points, batch)  # also creates the per-device constants before any capture
     torch.testing.assert_close(features[keep], eager(points, batch), rtol=1e-5, atol=1e-5)
     if device.type == "cuda":
         buffer, batch_buffer = points.clone(), batch.clone()
-        graph = torch.cuda.CUDAGraph()
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):  # warm-up off the default stream, as capture wants
-            static(buffer, batch_buffer)
-        torch.cuda.current_stream().wait_stream(stream)
-        with torch.cuda.graph(graph):
-            static(buffer, batch_buffer)
+        graph, _ = capture_cuda_graph(lambda: static(buffer, batch_buffer), device)
 
         def ours(k):
             buffer.copy_(frames[k][0])

@@ -15,6 +15,7 @@ autocast.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -61,6 +62,27 @@ def _only(projection: Projection, keep: torch.Tensor | None) -> Projection:
     if keep is None:
         return projection
     return replace(projection, cell=torch.where(keep, projection.cell, -1))
+
+
+class DecorationStage(NamedTuple):
+    """What :meth:`PillarOD.decoration_stage` hands the rest of the forward.
+
+    Attributes:
+        points: ``[N', 3 + F]`` float32, the kept points (all rows in the static frame).
+        point_batch: ``[N']`` int64 frame of each.
+        keep: ``[N']`` bool rows that take part (static frame); None after the crop.
+        projections: each view's :class:`Projection` of the points (rows outside ``keep``
+            off every grid).
+        bev: the points' projection onto the backbone's canvas.
+        decorated: ``[N', width]`` float32 PointNet input.
+    """
+
+    points: torch.Tensor
+    point_batch: torch.Tensor
+    keep: torch.Tensor | None
+    projections: list[Projection]
+    bev: Projection
+    decorated: torch.Tensor
 
 
 class PillarOD(nn.Module):
@@ -172,21 +194,10 @@ class PillarOD(nn.Module):
             return self._forward_chunked(points, point_batch, batch_size, timer, chunk)
         cl = self.channels_last
 
-        with timer.section("decoration"), torch.autocast(points.device.type, enabled=False):
-            points = points.float()
-            # Every point's cell of the backbone's canvas, made once: the crop, the canvas
-            # and the BEV view (the same grid, limited in z) all use it.
-            on_canvas = self.bev.project(points[:, :3])
-            keep = None
-            if point_mask is None:
-                kept = torch.nonzero(self.in_range(points, on_canvas)).squeeze(1)  # one read-back for all three
-                points, point_batch = points[kept], point_batch[kept]
-                on_canvas = Projection(coords=on_canvas.coords[kept], cell=on_canvas.cell[kept])
-            else:
-                keep = point_mask & self.in_range(points, on_canvas)
-            xyz = points[:, :3]
-            projections, bev, named = self._project(xyz, keep, on_canvas)
-            decorated = self.decoration(points, point_batch, batch_size, named)
+        with timer.section("decoration"):
+            points, point_batch, keep, projections, bev, decorated = self.decoration_stage(
+                points, point_batch, batch_size, point_mask
+            )
 
         with timer.section("point_mlps"):
             x = self.pointnet(decorated)
@@ -211,7 +222,34 @@ class PillarOD(nn.Module):
         with timer.section("backbone"):
             features = self.backbone(canvas)
         with timer.section("heads"):
-            return self.heads(features, HeadInputs(self.output_grid, xyz, point_batch, batch_size, keep))
+            return self.heads(features, HeadInputs(self.output_grid, points[:, :3], point_batch, batch_size, keep))
+
+    def decoration_stage(
+        self,
+        points: torch.Tensor,
+        point_batch: torch.Tensor,
+        batch_size: int,
+        point_mask: torch.Tensor | None = None,
+    ) -> DecorationStage:
+        """The forward's first stage, in float32 whatever the autocast: the crop to the range
+        (``point_mask=None``, one read-back) or, for the static frame, the range mask beside
+        ``point_mask``; every view's projection; the decorated points. Arguments as in
+        :meth:`forward` (not checked again here)."""
+        with torch.autocast(points.device.type, enabled=False):
+            points = points.float()
+            # Every point's cell of the backbone's canvas, made once: the crop, the canvas
+            # and the BEV view (the same grid, limited in z) all use it.
+            on_canvas = self.bev.project(points[:, :3])
+            keep = None
+            if point_mask is None:
+                kept = torch.nonzero(self.in_range(points, on_canvas)).squeeze(1)  # one read-back for all three
+                points, point_batch = points[kept], point_batch[kept]
+                on_canvas = Projection(coords=on_canvas.coords[kept], cell=on_canvas.cell[kept])
+            else:
+                keep = point_mask & self.in_range(points, on_canvas)
+            projections, bev, named = self._project(points[:, :3], keep, on_canvas)
+            decorated = self.decoration(points, point_batch, batch_size, named)
+        return DecorationStage(points, point_batch, keep, projections, bev, decorated)
 
     def _project(
         self, xyz: torch.Tensor, keep: torch.Tensor | None = None, canvas: Projection | None = None
