@@ -18,5 +18,9 @@ train:
   batch_size: 4
   epochs: 8
   warmup_epochs: 0.5
+  # 1,600 steps: the default 0.999 would leave 20% of the random initial weights in the
+  # evaluated average (every AP below 2% on the first GPU table); 0.99 averages the last
+  # ~100 steps, as ablation_tiny does.
+  ema_decay: 0.99
   checkpoint_every: 200
   val_pictures: 0

@@ -10,9 +10,34 @@ buffers (``num_batches_tracked``) are copied.
 from __future__ import annotations
 
 import copy
+import warnings
 
 import torch
 from torch import nn
+
+#: Above this share of the initial weights still in the average at a run's end, training warns.
+INITIAL_SHARE_WARNING = 0.05
+
+
+def initial_share(decay: float, steps: int) -> float:
+    """The weight the average still gives the model's initial (untrained) state after
+    ``steps`` updates with ``decay``: ``decay ** steps``."""
+    return decay**steps
+
+
+def warn_if_too_short(decay: float, steps: int) -> None:
+    """Warns when a run of ``steps`` is too short for ``decay``: its average, which is what
+    evaluation and checkpoints' users see, would still hold more than
+    :data:`INITIAL_SHARE_WARNING` of the random initial weights. ``ablation_tiny`` (600
+    steps) evaluated at BEV AP 0.0 with 0.999 (55% left) and 25.8 with 0.99."""
+    share = initial_share(decay, steps)
+    if share > INITIAL_SHARE_WARNING:
+        warnings.warn(
+            f"train.ema_decay={decay} averages over about {1 / (1 - decay):.0f} steps, but this run trains "
+            f"{steps}: at its end the evaluated average still holds {share:.0%} of the initial weights; "
+            f"use a decay of at most {INITIAL_SHARE_WARNING ** (1 / steps):.4f} for a run this short",
+            stacklevel=2,
+        )
 
 
 class ModelEMA:

@@ -57,7 +57,7 @@ from .distributed import (
     convert_sync_batchnorm,
     init_distributed,
 )
-from .ema import ModelEMA
+from .ema import ModelEMA, warn_if_too_short
 from .evaluation import EvalResult, evaluate_detector
 from .model import PillarOD
 from .progress import Progress
@@ -275,6 +275,8 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
     total = configured_steps(cfg, steps_per_epoch)
     warmup = tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch)
     schedule = WarmupCosine(total, min(warmup, total - 1), lr_start, lr_peak, lr_end)
+    if dist.is_main:
+        warn_if_too_short(tc.ema_decay, total)
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     max_seconds = tc.max_minutes * 60 if tc.max_minutes is not None else None
     budget = TimeBudget(max_seconds, total, tc.calibration_steps)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from torch import nn
 
-from pillar_od.ema import ModelEMA
+from pillar_od.ema import ModelEMA, initial_share, warn_if_too_short
 
 
 def model_filled_with(value: float) -> nn.Module:
@@ -82,3 +84,13 @@ def test_an_update_from_another_architecture_is_refused():
     ema = ModelEMA(model_filled_with(1.0), 0.5)
     with pytest.raises(ValueError, match="state-dict entries differ"):
         ema.update(nn.Sequential(nn.Linear(3, 4)))
+
+
+def test_a_run_too_short_for_its_decay_is_warned_about():
+    with pytest.warns(UserWarning, match=r"ema_decay=0.999 .* trains 1600: .* holds 20% of the initial weights"):
+        warn_if_too_short(0.999, 1600)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_if_too_short(0.999, 4000)  # 1.8% left
+        warn_if_too_short(0.99, 1600)
+    assert initial_share(0.99, 300) == pytest.approx(0.99**300)
