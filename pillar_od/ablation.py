@@ -149,6 +149,10 @@ class Run:
         trained) and seed: two runs with the same key train the same thing."""
         config = config_to_dict(load_config(preset, [*self.row.overrides, *shared, f"train.seed={self.seed}"]))
         config.pop("name", None)
+        # Where the frame cache lives changes nothing that is trained (frames are keyed by
+        # their generator's settings inside it), and it differs between machines: a run
+        # finished on one GPU machine is then still found by the next one's.
+        config["data"]["synthetic"].pop("cache_dir", None)
         text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 

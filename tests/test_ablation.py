@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pillar_od.ablation import ABLATION_DIR, Row, Table, collect, load_table, plan, render
+from pillar_od.ablation import ABLATION_DIR, Row, Table, collect, frame_cache_overrides, load_table, plan, render
 from pillar_od.config import load_config
 from pillar_od.configtools import ConfigError
 
@@ -155,8 +155,13 @@ def test_runs_of_one_configuration_train_once_and_other_tables_adopt_them(tmp_pa
     ablation.execute(runs_u, "synthetic_tiny", parallel=4, poll_s=0, root=tmp_path)
     assert sorted(FakeTraining.started) == [str(runs_u[2].directory), str(runs_u[3].directory)]  # only D trains
     assert (runs_u[1].directory / "same_as.txt").read_text().strip() == str(runs_t[1].directory)
-    # A shared override that changes training (another frame cache, a --set) is another key.
+    # A shared override that changes training (a --set) is another key; where the frame
+    # cache lives is not (each GPU machine has its own, and finished runs travel between them).
     assert runs_u[0].key("synthetic_tiny", ("train.lr_peak=0.01",)) != runs_u[0].key("synthetic_tiny")
+    other_cache = frame_cache_overrides("synthetic_tiny", tmp_path / "elsewhere")
+    assert other_cache and runs_u[0].key("synthetic_tiny", other_cache) == runs_u[0].key("synthetic_tiny")
+    frames_of_another_sensor = (*other_cache, "data.synthetic.sensor.num_beams=16")
+    assert runs_u[0].key("synthetic_tiny", frames_of_another_sensor) != runs_u[0].key("synthetic_tiny")
 
 
 def test_the_frame_cache_is_filled_once_and_holds_the_generated_frames(tmp_path):

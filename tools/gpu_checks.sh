@@ -142,6 +142,11 @@ runs = {str(p.parent.relative_to("runs/ablations")): json.loads(p.read_text()) f
 (out / "ablate_metrics.json").write_text(json.dumps(runs))
 (out / "ablate_tables.md").write_text("\n".join(p.read_text() for p in sorted(pathlib.Path("runs/ablations").glob("*/table.md"))))
 PY
+  # The finished runs' identities and metrics (a few kB; checkpoints and frames stay here):
+  # unpacked into runs/ablations/ and carried to the next call, they are skipped or adopted
+  # there instead of trained again.
+  find runs/ablations -path '*/seed*/*' \( -name key.txt -o -name metrics.json -o -name same_as.txt -o -name log.jsonl \) -print0 |
+    tar czf "$OUT/ablate_runs.tgz" --null -T -
 fi
 step "done (status $status)"
 # A lease returns at most 8 files: past that, everything but the library goes into one archive.
