@@ -313,15 +313,28 @@ def test_cuda_graph_under_autocast_replays_after_the_autocast_region_closed():
 
 
 @pytest.mark.cuda
-def test_cuda_compiled_frame_in_a_graph_gives_the_default_detections():
+@pytest.mark.parametrize("fusion", [None, 0.5], ids=["nms", "nms+fusion"])
+def test_cuda_compiled_frame_in_a_graph_gives_the_default_detections(fusion):
     """torch.compile(fullgraph=True) of the whole static frame (through the ops' fake
-    kernels), captured as a CUDA graph: no graph break, and the default path's boxes."""
-    cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.box_fusion_iou=0.5"])
+    kernels), captured as a CUDA graph: no graph break, and the default path's boxes.
+
+    The compiled kernels fuse element-wise chains and round differently from the eager
+    ones (scores within 1e-4). Box fusion averages every candidate within an IoU of a kept
+    box, and the untrained model's boxes are metres long and overlap everywhere: one
+    candidate on the other side of that IoU moves a fused box by metres (the first H200 run
+    of this test, 2026-12-15). So with fusion the graph is held to the same compiled frame
+    run outside a graph (what the capture must not change), and without it to the default
+    path."""
+    cfg = tiny_config(None, ["decode.score_threshold=0.0", f"decode.box_fusion_iou={fusion or 'null'}"])
     model = distinct_scores(eval_model(cfg))
     default = Detector(model, cfg, "cuda")
     compiled = Detector(model, cfg, "cuda", capacity=20_000, cuda_graph=True, compile_frame=True)
+    if fusion is None:
+        reference, tolerance = default, {"atol": 1e-3, "score_atol": 1e-4}
+    else:
+        reference = Detector(model, cfg, "cuda", capacity=20_000, compile_frame=True)
+        tolerance = {"atol": 1e-5, "score_atol": 1e-6}
     for seed in range(2):
         prepared = default.prepare_points(make_frame(seed, num_pedestrians=1).points.cuda())
-        want = default.detect_batch([prepared])[0].to("cpu")
-        # Fused element-wise kernels round differently from the eager ones.
-        assert_same_boxes(want, compiled.detect_batch([prepared])[0].to("cpu"), atol=1e-3, score_atol=1e-4)
+        want = reference.detect_batch([prepared])[0].to("cpu")
+        assert_same_boxes(want, compiled.detect_batch([prepared])[0].to("cpu"), **tolerance)
