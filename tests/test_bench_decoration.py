@@ -25,3 +25,15 @@ def test_bench_decoration_on_the_cpu(tmp_path, capsys):
     }
     assert all(r["ours_ms"] > 0 and r["peer_ms"] > 0 and r["bytes_moved"] > 0 for r in cases.values())
     assert result["rows"] and result["copy_gbps"] is None  # no floor without a GPU
+
+
+def test_the_compiled_decoration_stage_row_runs_and_matches_the_eager_stage(tmp_path):
+    """The row the GPU's cgraph frame runs (compiled, fullgraph), here un-graphed: it checks
+    the compiled stage against the eager one before timing it."""
+    out = tmp_path / "decoration.json"
+    bench.main(
+        ["--device", "cpu", "--points", "3000", "--sets", "1", "--warmup", "0", "--reps", "1"]
+        + ["--compile-stage", "--json", str(out)]
+    )
+    cases = {r["case"] for r in json.loads(out.read_text())["rows"]}
+    assert {"decoration stage (static)", "decoration stage (compiled)"} <= cases

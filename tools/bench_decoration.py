@@ -21,6 +21,10 @@ Rows:
   (the crop to the range, a host synchronisation, then projection and decoration). This is
   the stage that issue 14's 0.3 ms target is about; inside the full frame's graph the
   stages cannot be timed apart.
+- ``decoration stage (cgraph)`` (CUDA, or ``--compile-stage`` on the CPU): the same stage
+  compiled (``torch.compile(fullgraph=True)``, static shapes) and then captured, as
+  ``Detector(compile_frame=True, cuda_graph=True)`` runs it inside its frame: the
+  element-wise chains of the range mask, projections and decoration fuse into a few kernels.
 
 The floor is each input read once and each output written once, over the measured
 device-to-device copy bandwidth (CUDA only). Times are medians after warm-up (CUDA events
@@ -122,7 +126,9 @@ class ReferenceStatistics:
         decoration_module.pillar_ext.pillar_statistics = self._saved
 
 
-def run(device, num_points: int, sets: int, warmup: int, reps: int) -> tuple[list[Row], float | None]:
+def run(
+    device, num_points: int, sets: int, warmup: int, reps: int, compile_stage: bool = False
+) -> tuple[list[Row], float | None]:
     bandwidth = copy_bandwidth_gbps(device)
     compact, release = model_config("compact"), model_config("release")
     views = build_views(compact)
@@ -184,15 +190,18 @@ def run(device, num_points: int, sets: int, warmup: int, reps: int) -> tuple[lis
             "reference (torch index_add_)",
             n * (3 * 4 + 8 + 13 * 4),
         )
-    rows.append(
-        stage_row(device, compact, frames, sets, warmup, reps, bandwidth, stage_in + n * ours_compact.width * 4)
+    rows += stage_rows(
+        device, compact, frames, sets, warmup, reps, bandwidth, stage_in + n * ours_compact.width * 4, compile_stage
     )
     return rows, bandwidth
 
 
-def stage_row(device, config: ModelConfig, frames, sets, warmup, reps, bandwidth, bytes_moved) -> Row:
-    """The decoration stage of the static frame (a CUDA graph on the GPU) against the eager
-    frame's (see the module docstring); both are PillarOD's own code."""
+def stage_rows(
+    device, config: ModelConfig, frames, sets, warmup, reps, bandwidth, bytes_moved, compile_stage: bool
+) -> list[Row]:
+    """The decoration stage of the static frame (a CUDA graph on the GPU), and compiled
+    first when ``compile_stage``, against the eager frame's (see the module docstring); all
+    are PillarOD's own code."""
     model = PillarOD(config).to(device).eval()
 
     def eager(points, batch):
@@ -204,26 +213,45 @@ def stage_row(device, config: ModelConfig, frames, sets, warmup, reps, bandwidth
 
     points, batch = frames[0][0], frames[0][1]
     features, keep = static(points, batch)  # also creates the per-device constants before any capture
-    torch.testing.assert_close(features[keep], eager(points, batch), rtol=1e-5, atol=1e-5)
-    if device.type == "cuda":
-        buffer, batch_buffer = points.clone(), batch.clone()
-        graph, _ = capture_cuda_graph(lambda: static(buffer, batch_buffer), device)
-
-        def ours(k):
-            buffer.copy_(frames[k][0])
-            graph.replay()
-
-        case = "decoration stage (graph)"
-    else:
-
-        def ours(k):
-            return static(frames[k][0], frames[k][1])
-
-        case = "decoration stage (static)"
-    ours_ms = median_ms(ours, device, sets, warmup, reps)
+    want = eager(points, batch)
+    torch.testing.assert_close(features[keep], want, rtol=1e-5, atol=1e-5)
     peer_ms = median_ms(lambda k: eager(frames[k][0], frames[k][1]), device, sets, warmup, reps)
     floor = bytes_moved / (bandwidth * 1e9) * 1e3 if bandwidth else None
-    return Row(case, ours_ms, peer_ms, "eager stage (crop + sync)", peer_ms / ours_ms, floor, bytes_moved)
+    variants = [("graph" if device.type == "cuda" else "static", static)]
+    if compile_stage:
+        compiled = torch.compile(static, fullgraph=True, dynamic=False)
+        features, keep = compiled(points, batch)
+        # Fused kernels round differently (the decoration's divisions and means).
+        torch.testing.assert_close(features[keep], want, rtol=1e-4, atol=1e-4)
+        variants.append(("cgraph" if device.type == "cuda" else "compiled", compiled))
+    rows = []
+    for label, stage in variants:
+        if device.type == "cuda":
+            buffer, batch_buffer = points.clone(), batch.clone()
+            graph, _ = capture_cuda_graph(lambda s=stage, p=buffer, b=batch_buffer: s(p, b), device)
+
+            def ours(k, graph=graph, buffer=buffer):
+                buffer.copy_(frames[k][0])
+                graph.replay()
+
+        else:
+
+            def ours(k, stage=stage):
+                return stage(frames[k][0], frames[k][1])
+
+        ours_ms = median_ms(ours, device, sets, warmup, reps)
+        rows.append(
+            Row(
+                f"decoration stage ({label})",
+                ours_ms,
+                peer_ms,
+                "eager stage (crop + sync)",
+                peer_ms / ours_ms,
+                floor,
+                bytes_moved,
+            )
+        )
+    return rows
 
 
 def main(argv=None) -> dict:
@@ -235,13 +263,20 @@ def main(argv=None) -> dict:
     parser.add_argument("--reps", type=int, default=None, help="timed runs (default 50 CUDA, 10 CPU)")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
+    parser.add_argument(
+        "--compile-stage",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also time the decoration stage compiled (default: on CUDA only; compiling takes a minute on a CPU)",
+    )
     args = parser.parse_args(argv)
+    compile_stage = args.compile_stage if args.compile_stage is not None else args.device.startswith("cuda")
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     reps = args.reps if args.reps is not None else (50 if device.type == "cuda" else 10)
     with torch.no_grad():
-        rows, bandwidth = run(device, args.points, args.sets, args.warmup, reps)
+        rows, bandwidth = run(device, args.points, args.sets, args.warmup, reps, compile_stage)
     head = f"{'case':<26} {'ours ms':>9} {'peer ms':>9} {'x':>6} {'floor ms':>9} {'/floor':>7}  peer"
     frame = f"frame: {args.points:,} points, BEV 512 x 512 + cylindrical 2560 x 100, batch 1"
     print_bench_header(device, bandwidth, head, setup=frame)
