@@ -85,6 +85,18 @@ class DecorationStage(NamedTuple):
     decorated: torch.Tensor
 
 
+def union_of_intervals(intervals) -> list[tuple[float, float]]:
+    """The half-open intervals ``[low, high)`` as the fewest disjoint ones covering the same
+    values: sorted, empty ones dropped, overlapping or touching ones merged."""
+    merged: list[tuple[float, float]] = []
+    for low, high in sorted((float(a), float(b)) for a, b in intervals if a < b):
+        if merged and low <= merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], high))
+        else:
+            merged.append((low, high))
+    return merged
+
+
 class PillarOD(nn.Module):
     """The detector of Wang et al. (ECCV 2020), configured by :class:`ModelConfig`."""
 
@@ -146,10 +158,12 @@ class PillarOD(nn.Module):
         if len(bounds) < len(ranges):
             return keep
         z = points[:, 2]
-        in_z = torch.zeros_like(keep)
-        for z0, z1 in bounds:
-            in_z |= (z >= z0) & (z < z1)
-        return keep & in_z
+        in_z = None
+        # Views of one z range (the default BEV and cylindrical) test it once.
+        for z0, z1 in union_of_intervals(bounds):
+            inside = (z >= z0) & (z < z1)
+            in_z = inside if in_z is None else in_z | inside
+        return keep & in_z if in_z is not None else torch.zeros_like(keep)
 
     def forward(
         self,

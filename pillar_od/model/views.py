@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import BevGridConfig, CylindricalGridConfig, ModelConfig, SphericalGridConfig, XzGridConfig
-from ..devices import constant_like
+from ..devices import constant_like, device_constant
 
 
 @dataclass(frozen=True)
@@ -117,10 +117,12 @@ class View(ABC):
         origin = constant_like(self.grid.origin, uv)
         cell = constant_like(self.grid.cell, uv)
         coords = (uv - origin) / cell
-        col, row = coords[:, 0].floor().long(), coords[:, 1].floor().long()
+        # Column and row of every point in one pass each (the same integers as one axis at a
+        # time, in 6 kernels fewer: inside a CUDA graph each costs a few microseconds).
+        cells = coords.floor().long()  # [N, 2] (col, row)
         h, w = self.grid.shape
-        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        index = torch.where(inside, row * w + col, -1)
+        inside = ((cells >= 0) & (cells < device_constant((w, h), torch.int64, cells.device))).all(dim=1)
+        index = torch.where(inside, cells[:, 1] * w + cells[:, 0], -1)
         return Projection(coords=coords, cell=index)
 
     def cell_center_coords(self, coords: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,7 @@ import torch
 from pillar_od.config import CONFIG_DIR
 from pillar_od.data.frame import collate
 from pillar_od.model import PillarOD
+from pillar_od.model.detector import union_of_intervals
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.anchor import ANCHOR_HEADINGS
 
@@ -223,3 +224,20 @@ def test_compiled_dense_networks_compute_what_the_eager_ones_do():
             torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9, msg=f"{name} (training={training})")
             for a, b in zip(got_grads, want_grads):
                 torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"{name} gradients (training={training})")
+
+
+def test_union_of_intervals_merges_overlapping_and_touching_half_open_ranges():
+    assert union_of_intervals([(-3, 3), (-3, 7)]) == [(-3.0, 7.0)]
+    assert union_of_intervals([(2, 4), (0, 2), (5, 6)]) == [(0.0, 4.0), (5.0, 6.0)]  # [0,2) + [2,4) = [0,4)
+    assert union_of_intervals([(0, 1), (1.5, 1.0), (0.2, 0.4)]) == [(0.0, 1.0)]  # empty and inner ones go
+    assert union_of_intervals([]) == []
+
+
+def test_the_range_keeps_points_in_either_views_z_range_and_none_between_them():
+    cfg = tiny_config(None, ["model.cylindrical.z_range=[1, 2]", "model.grid.z_range=[-3, 0]"])
+    model = PillarOD(cfg.model)
+    assert sorted(view.z_range for view in model.views) == [(-3.0, 0.0), (1.0, 2.0)]
+    z = torch.tensor([-3.0, -0.01, 0.0, 0.5, 1.0, 1.99, 2.0])
+    points = torch.zeros(len(z), 3 + cfg.model.point_features)
+    points[:, 0], points[:, 2] = 1.0, z
+    assert model.in_range(points).tolist() == [True, True, False, False, True, True, False]
