@@ -184,3 +184,53 @@ def test_the_frame_cache_is_filled_once_and_holds_the_generated_frames(tmp_path)
     config = load_config("synthetic_tiny", [cache, *sizes]).data.synthetic
     cached = FrameCache(config.cache_dir, config.cache_key()).load("val", 1)
     assert np.array_equal(cached.points.numpy(), generate_frame(config, "val", 1).points.numpy())
+
+
+class SlowTraining:
+    """A training run that ends on its third poll; counts how many run at once."""
+
+    started: list[str] = []
+    running = 0
+    most_at_once = 0
+
+    def __init__(self, command, stdout=None, stderr=None, env=None):
+        self.directory = Path(command[command.index("--out") + 1])
+        self.polls = 0
+        SlowTraining.started.append(str(self.directory))
+        SlowTraining.running += 1
+        SlowTraining.most_at_once = max(SlowTraining.most_at_once, SlowTraining.running)
+
+    def poll(self):
+        self.polls += 1
+        if self.polls < 3:
+            return None
+        (self.directory / "metrics.json").write_text(json.dumps(fake_metrics(0.5, 0.25)))
+        SlowTraining.running -= 1
+        return 0
+
+
+def test_tables_named_together_train_as_one_pool_and_share_rows(tmp_path, monkeypatch):
+    """``ablate.py A B --parallel 3``: B's rows start while A's still run (one pool), the
+    row the two share trains once, and each table is rendered."""
+    import pillar_od.ablation as ablation
+
+    monkeypatch.setattr(ablation.subprocess, "Popen", SlowTraining)
+    monkeypatch.setattr(ablation.time, "sleep", lambda s: None)
+    SlowTraining.started, SlowTraining.running, SlowTraining.most_at_once = [], 0, 0
+    tables = {"a": ["model.interpolation=nearest", "model.interpolation=bilinear"], "b": ["", "train.lr_peak=0.01"]}
+    for name, rows in tables.items():
+        lines = [f"caption: {name}", "class: vehicle", "preset: synthetic_tiny", "rows:"]
+        lines += [f"  - name: row{i}\n    set: [{r}]" for i, r in enumerate(rows)]
+        (tmp_path / f"{name}.yaml").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    argv = [str(tmp_path / "a.yaml"), str(tmp_path / "b.yaml"), "--seeds", "1", "--out", str(out)]
+    ablate = load_tool("ablate")
+    assert ablate.main(argv + ["--parallel", "3", "--no-frame-cache"]) == 0
+    # b's row0 is the preset's default, a's bilinear row: trained once, adopted by the other;
+    # b's row1 started while a's two ran.
+    trained = [out / "a" / "row0" / "seed0", out / "a" / "row1" / "seed0", out / "b" / "row1" / "seed0"]
+    assert sorted(SlowTraining.started) == sorted(map(str, trained))
+    assert SlowTraining.most_at_once == 3
+    assert (out / "b" / "row0" / "seed0" / "same_as.txt").read_text().strip() == str(out / "a" / "row1" / "seed0")
+    assert "| row0 | 1/1 |" in (out / "b" / "table.md").read_text()
+    assert "| row1 | 1/1 |" in (out / "a" / "table.md").read_text()

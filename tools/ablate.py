@@ -4,13 +4,16 @@ several seeds and prints the table in the paper's layout beside the paper's numb
     python tools/ablate.py table6                    # nearest vs bilinear, 2 seeds a row
     python tools/ablate.py table5 --seeds 3 --parallel 4
     python tools/ablate.py all --max-minutes 9       # every table; stop each run at 9 min
+    python tools/ablate.py table3 precision --parallel 4   # both tables' runs share the 4 slots
     python tools/ablate.py table6 --tiny             # the same table at CPU scale
     python tools/ablate.py configs/ablations/my_table.yaml --report-only
 
 Runs live in ``<out>/<table>/<row>/seed<k>`` (default ``runs/ablations``, or
 ``runs/ablations_tiny`` with ``--tiny``); finished runs are skipped and stopped ones resumed,
 so repeating the command after an interruption (or on the next short GPU job) continues the
-table. The rendered table is written to ``<out>/<table>/table.md``. Synthetic frames are
+table. The rendered table is written to ``<out>/<table>/table.md``. Tables named together
+train as one pool of runs (per preset), in the order given: ``--parallel`` slots are filled
+from the next table when one runs out of rows, so a short GPU job can be packed full. Synthetic frames are
 generated once, with every core, into ``<out>/frames`` before the runs start, and a row
 equal to one of another table is not trained twice (see :mod:`pillar_od.ablation`).
 """
@@ -39,7 +42,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "table", help="a table name in configs/ablations/ (table1, table3, table5, table6), 'all', or a YAML path"
+        "tables",
+        nargs="+",
+        metavar="table",
+        help="table names in configs/ablations/ (table1, table3, table5, table6, precision, ...), 'all' "
+        "(the paper's tables), or YAML paths",
     )
     parser.add_argument("--seeds", type=int, default=2, help="seeds per row (default 2)")
     parser.add_argument("--tiny", action="store_true", help="train the table's CPU-scale preset")
@@ -67,19 +74,28 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.seeds < 1 or args.parallel < 1 or (args.frame_workers is not None and args.frame_workers < 1):
         raise ConfigError("--seeds, --parallel and --frame-workers must be positive")
-    names = sorted(p.stem for p in ABLATION_DIR.glob("table*.yaml")) if args.table == "all" else [args.table]
+    names: list[str] = []
+    for name in args.tables:
+        expanded = sorted(p.stem for p in ABLATION_DIR.glob("table*.yaml")) if name == "all" else [name]
+        names += [n for n in expanded if n not in names]
+    tables = [load_table(name) for name in names]  # every name checked before anything trains
     out = args.out or Path("runs") / ("ablations_tiny" if args.tiny else "ablations")
     # The time budget does not change what a run trains (it resumes); --set overrides do.
     budget = (f"train.max_minutes={args.max_minutes}",) if args.max_minutes else ()
-    complete = True
-    for name in names:
-        table = load_table(name)
-        preset = table.tiny_preset if args.tiny else table.preset
-        runs = plan(table, args.seeds, out)
-        if not args.report_only:
+    planned = {table.name: plan(table, args.seeds, out) for table in tables}
+    if not args.report_only:
+        # One pool of runs per preset, in the tables' order: a row shared by two tables (or
+        # equal to a finished one) trains once, and the slots never idle between tables.
+        presets: dict[str, list] = {}
+        for table in tables:
+            presets.setdefault(table.tiny_preset if args.tiny else table.preset, []).extend(planned[table.name])
+        for preset, runs in presets.items():
             shared = (() if args.no_frame_cache else frame_cache_overrides(preset, out)) + tuple(args.set)
             prepare_frames(runs, preset, shared, args.frame_workers)
             execute(runs, preset, args.parallel, budget, args.device, args.threads, shared=shared, root=out)
+    complete = True
+    for table in tables:
+        runs = planned[table.name]
         text = render(table, collect(table, runs), args.seeds)
         (out / table.name).mkdir(parents=True, exist_ok=True)
         (out / table.name / "table.md").write_text(text)
