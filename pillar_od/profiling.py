@@ -53,6 +53,29 @@ def median_ms(fn: Callable[[int], object], device: torch.device, sets: int, warm
     return statistics.median(times)
 
 
+def profile_to_file(
+    fn: Callable[[int], object], runs: int, device: torch.device, path: str, label: str, rows: int = 25
+):
+    """Runs ``fn(0) .. fn(runs - 1)`` under ``torch.profiler`` and appends to ``path`` the
+    operators and kernels by device time (by host time on the CPU), then by host time,
+    under a ``## label`` heading; returns the profiler's ``key_averages()`` (counts and
+    times summed over the runs)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities) as prof:
+        for k in range(runs):
+            fn(k)
+        sync(device)
+    averages = prof.key_averages()
+    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    with open(path, "a") as handle:
+        handle.write(f"## {label} ({runs} runs)\n\n")
+        handle.write(averages.table(sort_by=sort, row_limit=rows) + "\n")
+        handle.write(averages.table(sort_by="self_cpu_time_total", row_limit=rows) + "\n\n")
+    return averages
+
+
 def copy_bandwidth_gbps(device: torch.device) -> float | None:
     """Measured device-to-device copy bandwidth (bytes read + written per second), in GB/s;
     ``None`` on the CPU. The ceiling that benchmarks compare memory-bound ops with."""

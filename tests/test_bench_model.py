@@ -64,3 +64,13 @@ def test_a_failing_path_is_reported_and_the_other_rows_still_run(tmp_path, capsy
     assert eager["path"] == "eager" and eager["latency_ms"] > 0
     assert static == {"dtype": "fp32", "path": "static", "error": "RuntimeError: capture failed"}
     assert "training step (batch 2" in text  # the rows after the failure ran
+
+
+def test_bench_model_profiles_every_path_and_dtype_it_times(tmp_path):
+    profile = tmp_path / "profile.txt"
+    args = ["--device", "cpu", "--preset", "synthetic_tiny", "--iters", "1", "--warmup", "0", "--frames", "1"]
+    args += ["--dtypes", "fp32", "--paths", "eager", "static", "--profile", str(profile)]
+    assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 0
+    text = profile.read_text()
+    assert "## synthetic_tiny eager fp32 (3 runs)" in text and "## synthetic_tiny static fp32 (3 runs)" in text
+    assert "pillar_ext::scatter_max" in text  # our ops show up among the operators

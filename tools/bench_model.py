@@ -19,6 +19,8 @@ that repeated runs do not measure the cache. For every preset:
   gather, backbone, heads, decoding with NMS).
 - one training step (forward, targets, loss, backward, Adam) at ``--train-batch`` frames in
   the preset's mixed precision: median time and peak memory (``max_memory_allocated``);
+- with ``--profile FILE``, the operators and kernels of 3 frames of every path and dtype
+  by device time (``torch.profiler``), appended to FILE;
 - FLOPs per frame (``torch.utils.flop_counter``: convolutions and matrix products) and the
   floor: FLOPs over the matrix rate measured here in the same dtype, and how far the
   measured latency is from it.
@@ -44,7 +46,7 @@ from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
 from pillar_od.inference import StaticFrames
 from pillar_od.model import PillarOD
-from pillar_od.profiling import StageTimer, median_ms, sync
+from pillar_od.profiling import StageTimer, median_ms, profile_to_file, sync
 from pillar_od.task import build_task
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16}
@@ -149,6 +151,11 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
             )
             # As measured, so that a job stopped by its time limit still shows what ran.
             print(f"  measured {preset} {path} {dtype_name}: {ms:.2f} ms", flush=True)
+            if args.profile:
+                # Kernels replayed from a CUDA graph are traced too (CUPTI), host gaps are not.
+                profile_to_file(
+                    lambda k, run=run: run(k % len(inputs)), 3, device, args.profile, f"{preset} {path} {dtype_name}"
+                )
 
     for dtype_name in args.dtypes:
         dtype = DTYPES[dtype_name]
@@ -258,6 +265,9 @@ def main(argv=None) -> int:
     parser.add_argument("--train-batch", type=int, default=2, help="frames per training step")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--json", help="write the results here")
+    parser.add_argument(
+        "--profile", help="append torch.profiler tables of 3 frames of every path and dtype to this file"
+    )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     if args.threads:

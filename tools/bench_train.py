@@ -41,7 +41,7 @@ from pillar_od.data.build import build_dataset
 from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
 from pillar_od.distributed import DistInfo
-from pillar_od.profiling import sync
+from pillar_od.profiling import profile_to_file, sync
 
 SYNC_EVENTS = ("aten::_local_scalar_dense", "aten::nonzero", "cudaStreamSynchronize", "cudaDeviceSynchronize")
 
@@ -96,20 +96,10 @@ def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, li
 def profile_steps(step, args, device: torch.device, label: str) -> dict:
     """``--profile-steps`` steps under torch.profiler: tables to ``--profile`` (appended)
     and the host synchronisations per step."""
-    from torch.profiler import ProfilerActivity, profile
-
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    with profile(activities=activities) as prof:
-        for k in range(args.profile_steps):
-            step(k)
-        sync(device)
-    averages = prof.key_averages()
+    averages = profile_to_file(step, args.profile_steps, device, args.profile, label, args.profile_rows)
     counts = {e.key: e.count / args.profile_steps for e in averages if e.key in SYNC_EVENTS}
-    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     with open(args.profile, "a") as handle:
-        handle.write(f"## {label} ({args.profile_steps} steps)\n\nper step: {json.dumps(counts)}\n\n")
-        handle.write(averages.table(sort_by=sort, row_limit=args.profile_rows) + "\n")
-        handle.write(averages.table(sort_by="self_cpu_time_total", row_limit=args.profile_rows) + "\n\n")
+        handle.write(f"{label}: host synchronisations per step {json.dumps(counts)}\n\n")
     return {"syncs_per_step": counts}
 
 

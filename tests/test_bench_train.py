@@ -1,0 +1,25 @@
+"""tools/bench_train.py runs the real training step end to end at a tiny size on the CPU:
+the plain row, a --variant row, the profile with its synchronisation counts, and the JSON."""
+
+from __future__ import annotations
+
+import json
+
+from .tools import FAST_RUN, load_tool
+
+bench = load_tool("bench_train")
+
+
+def test_bench_train_on_the_cpu(tmp_path, capsys):
+    out, profile = tmp_path / "train.json", tmp_path / "profile.txt"
+    args = ["--device", "cpu", "--preset", "synthetic_tiny", "--frames", "2", "--iters", "2", "--warmup", "1"]
+    args += ["--profile", str(profile), "--profile-steps", "1", "--json", str(out)]
+    args += ["--variant", "b1", "train.batch_size=1"]
+    assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 0
+    text = capsys.readouterr().out
+    assert "synthetic_tiny [b1: train.batch_size=1]: batch 1" in text
+    rows = json.loads(out.read_text())
+    assert [r["batch"] for r in rows] == [2, 1]  # FAST_RUN trains batches of 2
+    assert all(r["step_ms"] > 0 and r["frames_per_s"] > 0 for r in rows)
+    assert "## synthetic_tiny (1 runs)" in profile.read_text()
+    assert "host synchronisations per step" in profile.read_text()
