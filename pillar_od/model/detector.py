@@ -5,6 +5,8 @@
       -> decorate (pillar statistics in every view) -> PointNet
       -> per view: embed -> scatter_max into a canvas -> ViewNet -> bilinear gather
       -> concat [views..., point-wise branch] -> fusion MLP -> scatter_max into the BEV canvas
+         (on CUDA the fusion's first linear layer acts on each view's canvas before the
+         gather, which is linear: the same function, a third of the gathered channels)
       -> PointPillars backbone -> the head of ``config.head.type`` (:mod:`pillar_od.task`)
 
 All canvases are channels-last (see :mod:`pillar_od.model.pointnet`). The geometry (crop,
@@ -120,6 +122,15 @@ class PillarOD(nn.Module):
         self.pointwise = PointMLP(pointwise_in, config.pointwise_channels)
         fused = sum(net.out_channels for net in view_nets.values()) + config.pointwise_channels
         self.fusion = PointMLP(fused, config.fusion_channels)
+        # Each view's columns of the fusion's first linear layer, then the point-wise branch's.
+        starts = [0]
+        for view in self.views:
+            starts.append(starts[-1] + view_nets[view.name].out_channels)
+        self._fusion_columns = {v.name: (starts[i], starts[i + 1]) for i, v in enumerate(self.views)}
+        self._pointwise_column = starts[-1]
+        #: Apply the fusion's first linear layer to each view's CNN output before the gather
+        #: (see :meth:`_fuses_before_gather`); None: on CUDA only.
+        self.fuse_before_gather: bool | None = None
         self.backbone = PillarBackbone(config.fusion_channels, config.backbone)
         # Imported here: the task package builds on the model's layers and views.
         from ..task import build_head
@@ -217,7 +228,7 @@ class PillarOD(nn.Module):
             x = self.pointnet(decorated)
             embeddings = [self.view_embeddings[view.name](x) for view in self.views]
 
-        gathered = []
+        gathered, early = [], self._fuses_before_gather(decorated)
         for view, projection, embedding in zip(self.views, projections, embeddings):
             with timer.section("scatter"):
                 pillar = projection.pillar_index(point_batch, view.grid)
@@ -225,10 +236,12 @@ class PillarOD(nn.Module):
             with timer.section("view_cnns"):
                 features = self.view_nets[view.name](canvas)
             with timer.section("gather"):
+                if early:
+                    features = self._fusion_canvas(view, features)
                 gathered.append(self._gather(features, projection, point_batch))
 
         with timer.section("point_mlps"):
-            fused = self._fuse(decorated, x, gathered)
+            fused = self._fuse(decorated, x, gathered, early)
         with timer.section("scatter"):
             canvas = scatter_to_canvas(
                 fused, bev.pillar_index(point_batch, self.bev.grid), batch_size, self.bev.grid, cl
@@ -289,16 +302,53 @@ class PillarOD(nn.Module):
         return view.project(xyz)
 
     def _gather(self, features: torch.Tensor, projection: Projection, point_batch: torch.Tensor) -> torch.Tensor:
-        """``[N, C]`` one view's CNN output at its points (zero off the grid)."""
+        """``[N, C]`` a view's canvas ``features [B, C, H, W]`` at its points (zero off the grid)."""
         return gather_from_canvas(
             features, projection.gather_coords, point_batch, projection.valid, self.config.interpolation
         )
 
-    def _fuse(self, decorated: torch.Tensor, x: torch.Tensor, gathered: list[torch.Tensor]) -> torch.Tensor:
+    def _fuses_before_gather(self, like: torch.Tensor) -> bool:
+        """Whether the fusion's first (linear) layer acts on each view's CNN output before the
+        gather (:meth:`_fusion_canvas`) rather than on the gathered features, for tensors on
+        ``like``'s device: :attr:`fuse_before_gather`, or by default on CUDA only.
+
+        The gather interpolates linearly, so ``W @ gather(F) == gather(W F)`` up to float
+        rounding. On a GPU projecting first moves ``fusion_channels`` (128) values per tap
+        instead of the view's 384, forward and in the backward's atomics, for a 1 x 1
+        convolution over the canvas that the tensor cores run in a small fraction of the
+        frame. On a CPU that convolution's FLOPs cost more than the traffic saved: a canvas
+        has several times as many cells as a frame has points."""
+        return like.is_cuda if self.fuse_before_gather is None else self.fuse_before_gather
+
+    def _fusion_canvas(self, view: View, features: torch.Tensor) -> torch.Tensor:
+        """``[B, fusion_channels, H, W]``: ``view``'s CNN output ``features [B, C, H, W]``
+        through its columns of the fusion's first linear layer, at every cell.
+
+        A matrix product over the cells (``linear`` of the channels-last layout, a view of
+        it), not a 1 x 1 convolution: cuDNN convolutions use TF32 in float32 by default,
+        matrix products do not, so float32 keeps the precision of the layer it replaces."""
+        first, (start, end) = self.fusion[0], self._fusion_columns[view.name]
+        cells = features.permute(0, 2, 3, 1)  # [B, H, W, C], contiguous for a channels-last canvas
+        return nn.functional.linear(cells, first.weight[:, start:end]).permute(0, 3, 1, 2)
+
+    def _fuse(
+        self, decorated: torch.Tensor, x: torch.Tensor, gathered: list[torch.Tensor], projected: bool
+    ) -> torch.Tensor:
         """``[N, fusion_channels]`` the fusion MLP over the gathered view features and the
-        point-wise branch (of the decorated points or the PointNet output ``x``)."""
+        point-wise branch (of the decorated points or the PointNet output ``x``).
+        ``projected``: the gathered features are of the views' :meth:`_fusion_canvas`, so
+        they carry the first layer's product already and are summed with the point-wise
+        branch's share instead of concatenated."""
         pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
-        return self.fusion(torch.cat(gathered + [pointwise], dim=1))
+        if not projected:
+            return self.fusion(torch.cat(gathered + [pointwise], dim=1))
+        first = self.fusion[0]
+        out = nn.functional.linear(pointwise, first.weight[:, self._pointwise_column :])
+        for view_part in gathered:
+            out = out + view_part
+        for layer in list(self.fusion)[1:]:
+            out = layer(out)
+        return out
 
     def _check_point_mask(self, point_mask: torch.Tensor, points: torch.Tensor, chunk: int | None) -> None:
         if point_mask.shape != (points.shape[0],) or point_mask.dtype != torch.bool:
@@ -360,6 +410,7 @@ class PillarOD(nn.Module):
             with timer.section("point_mlps"):
                 return rows_batch, projections, bev, decorated, self.pointnet(decorated)
 
+        early = self._fuses_before_gather(points)
         view_canvases = [CanvasMax(batch_size, view.grid, cl) for view in self.views]
         for start in range(0, n, chunk):
             rows_batch, projections, _, _, x = point_features(start)
@@ -371,7 +422,9 @@ class PillarOD(nn.Module):
         view_features = []
         for view, canvas in zip(self.views, view_canvases):
             with timer.section("view_cnns"):
-                view_features.append(self.view_nets[view.name](canvas.canvas()))
+                features = self.view_nets[view.name](canvas.canvas())
+                # Through the fusion's first layer once for all chunks (see _fuses_before_gather).
+                view_features.append(self._fusion_canvas(view, features) if early else features)
         del view_canvases
 
         bev_canvas = CanvasMax(batch_size, self.bev.grid, cl)
@@ -383,7 +436,7 @@ class PillarOD(nn.Module):
                     for projection, features in zip(projections, view_features)
                 ]
             with timer.section("point_mlps"):
-                fused = self._fuse(decorated, x, gathered)
+                fused = self._fuse(decorated, x, gathered, early)
             with timer.section("scatter"):
                 bev_canvas.add(fused, bev.pillar_index(rows_batch, self.bev.grid))
         del view_features

@@ -9,6 +9,7 @@ from pillar_od.config import CONFIG_DIR
 from pillar_od.data.frame import collate
 from pillar_od.model import PillarOD
 from pillar_od.model.detector import union_of_intervals
+from pillar_od.model.pointnet import gather_from_canvas
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.anchor import ANCHOR_HEADINGS
 
@@ -241,3 +242,48 @@ def test_the_range_keeps_points_in_either_views_z_range_and_none_between_them():
     points = torch.zeros(len(z), 3 + cfg.model.point_features)
     points[:, 0], points[:, 2] = 1.0, z
     assert model.in_range(points).tolist() == [True, True, False, False, True, True, False]
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "nearest"])
+def test_the_fusion_layer_before_the_gather_is_the_fusion_layer_after_it(mode):
+    """``W @ gather(F) == gather(W F)``: the gather interpolates linearly, so the fusion's
+    first layer may act on the canvas first (PillarOD.fuse_before_gather), forward and
+    backward, for points inside, on the border and outside the grid."""
+    g = torch.Generator().manual_seed(0)
+    features = torch.randn(2, 24, 9, 13, generator=g, dtype=torch.float64).to(memory_format=torch.channels_last)
+    weight = torch.randn(8, 24, generator=g, dtype=torch.float64)
+    coords = torch.rand(300, 2, generator=g, dtype=torch.float64) * torch.tensor([15.0, 11.0]) - 1.0
+    point_batch = (torch.rand(300, generator=g) < 0.5).long()
+    valid = torch.rand(300, generator=g) < 0.9
+    results = []
+    for early in (False, True):
+        f, w = features.clone().requires_grad_(), weight.clone().requires_grad_()
+        if early:
+            out = gather_from_canvas(
+                torch.nn.functional.conv2d(f, w[:, :, None, None]), coords, point_batch, valid, mode
+            )
+        else:
+            out = torch.nn.functional.linear(gather_from_canvas(f, coords, point_batch, valid, mode), w)
+        out.backward(torch.linspace(-1, 1, out.numel(), dtype=torch.float64).view_as(out))
+        results.append((out.detach(), f.grad, w.grad))
+    for before, after in zip(*results):
+        torch.testing.assert_close(after, before, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("views", [["bev", "cyv"], ["bev", "xz"], ["spv"], []])
+@pytest.mark.parametrize("training", [False, True])
+def test_the_model_fusing_before_the_gather_gives_the_same_maps(views, training):
+    """The CUDA default (fuse_before_gather) and the CPU default give the same maps, in the
+    cropped, the static (evaluation) and the chunked (evaluation) forward."""
+    model = PillarOD(tiny_config(None, [f"model.views=[{', '.join(views)}]"]).model).train(training)
+    batch = batch_of_two()
+    mask = torch.rand(batch.points.shape[0], generator=torch.Generator().manual_seed(3)) < 0.9
+    kinds = [{}] if training else [{}, {"point_mask": mask}, {"point_chunk": 2000}]
+    for kwargs in kinds:
+        outputs = []
+        for early in (False, True):
+            model.fuse_before_gather = early
+            with torch.no_grad():
+                outputs.append(model(batch.points, batch.point_batch, batch.batch_size, **kwargs))
+        for name in ("cls_logits", "box_regression"):
+            torch.testing.assert_close(getattr(outputs[1], name), getattr(outputs[0], name), rtol=1e-4, atol=1e-4)
