@@ -313,11 +313,11 @@ class PillarOD(nn.Module):
         ``like``'s device: :attr:`fuse_before_gather`, or by default on CUDA only.
 
         The gather interpolates linearly, so ``W @ gather(F) == gather(W F)`` up to float
-        rounding. On a GPU projecting first moves ``fusion_channels`` (128) values per tap
-        instead of the view's 384, forward and in the backward's atomics, for a 1 x 1
-        convolution over the canvas that the tensor cores run in a small fraction of the
-        frame. On a CPU that convolution's FLOPs cost more than the traffic saved: a canvas
-        has several times as many cells as a frame has points."""
+        rounding. On a GPU applying the layer first moves ``fusion_channels`` (128) values
+        per tap instead of the view's 384, forward and in the backward's atomics, for a
+        matrix product over the canvas's cells that the tensor cores run in a small fraction
+        of the frame. On a CPU that product's FLOPs cost more than the traffic saved: a
+        canvas has several times as many cells as a frame has points."""
         return like.is_cuda if self.fuse_before_gather is None else self.fuse_before_gather
 
     def _fusion_canvas(self, view: View, features: torch.Tensor) -> torch.Tensor:
@@ -343,7 +343,7 @@ class PillarOD(nn.Module):
         if not projected:
             return self.fusion(torch.cat(gathered + [pointwise], dim=1))
         first = self.fusion[0]
-        out = nn.functional.linear(pointwise, first.weight[:, self._pointwise_column :])
+        out = nn.functional.linear(pointwise, first.weight[:, self._pointwise_column :], first.bias)
         for view_part in gathered:
             out = out + view_part
         for layer in list(self.fusion)[1:]:
