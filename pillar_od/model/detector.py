@@ -17,7 +17,7 @@ autocast.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 from torch import nn
@@ -307,6 +307,11 @@ class PillarOD(nn.Module):
             features, projection.gather_coords, point_batch, projection.valid, self.config.interpolation
         )
 
+    @property
+    def _fusion_input_layer(self) -> nn.Linear:
+        """The fusion MLP's first layer (a Linear of its concatenated inputs)."""
+        return cast(nn.Linear, self.fusion[0])
+
     def _fuses_before_gather(self, like: torch.Tensor) -> bool:
         """Whether the fusion's first (linear) layer acts on each view's CNN output before the
         gather (:meth:`_fusion_canvas`) rather than on the gathered features, for tensors on
@@ -327,7 +332,7 @@ class PillarOD(nn.Module):
         A matrix product over the cells (``linear`` of the channels-last layout, a view of
         it), not a 1 x 1 convolution: cuDNN convolutions use TF32 in float32 by default,
         matrix products do not, so float32 keeps the precision of the layer it replaces."""
-        first, (start, end) = self.fusion[0], self._fusion_columns[view.name]
+        first, (start, end) = self._fusion_input_layer, self._fusion_columns[view.name]
         cells = features.permute(0, 2, 3, 1)  # [B, H, W, C], contiguous for a channels-last canvas
         return nn.functional.linear(cells, first.weight[:, start:end]).permute(0, 3, 1, 2)
 
@@ -342,7 +347,7 @@ class PillarOD(nn.Module):
         pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
         if not projected:
             return self.fusion(torch.cat(gathered + [pointwise], dim=1))
-        first = self.fusion[0]
+        first = self._fusion_input_layer
         out = nn.functional.linear(pointwise, first.weight[:, self._pointwise_column :], first.bias)
         for view_part in gathered:
             out = out + view_part
