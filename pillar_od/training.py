@@ -709,7 +709,14 @@ def train(
         try:
             with DeferredInterrupt() as interrupt:
                 stopped = train_loop(run, interrupt, stop_at_step)
-            return finish_run(run, stopped, interrupt)
+            result = finish_run(run, stopped, interrupt)
+            if dist.distributed:
+                # Every process leaves together, after the main one has written the last
+                # checkpoint: one that tore its process group down while the other was
+                # still writing aborted once in gloo's teardown (SIGABRT, "terminate called
+                # without an active exception"; CI, 2026-12-15).
+                torch.distributed.barrier()
+            return result
         finally:
             run.log.close()
     finally:
