@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import signal
 import threading
@@ -368,14 +369,31 @@ def train_step(state: TrainingState, batch, cfg: Config, device: torch.device, a
 # ---- logging ----
 
 
-def open_tensorboard(path: Path):
-    """A SummaryWriter, or None with one warning when TensorBoard is not installed."""
+def open_tensorboard(path: Path, resumed_at: int = 0):
+    """A SummaryWriter, or None with one warning when TensorBoard is not installed. A run
+    resumed from step ``resumed_at`` purges the events logged after it (by the process that
+    ran on past its last checkpoint): they are trained, and logged, again."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError as exc:
         warnings.warn(f"TensorBoard is not available ({exc}); logging to log.jsonl only", RuntimeWarning, stacklevel=2)
         return None
-    return SummaryWriter(str(path))
+    return SummaryWriter(str(path), purge_step=resumed_at + 1 if resumed_at else None)
+
+
+def drop_records_after(path: Path, step: int) -> None:
+    """Rewrites the JSONL log ``path`` without its records of steps after ``step`` (a run
+    resumed from the checkpoint of ``step`` trains and logs those steps again, so a killed
+    run's log would hold them twice). Atomic: a crash leaves the old or the new file."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
+    if len(kept) == len(lines):
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept))
+    os.replace(tmp, path)
 
 
 class RunLog:
@@ -385,7 +403,9 @@ class RunLog:
 
     def __init__(self, cfg: Config, run_dir: Path, state: TrainingState, dist: DistInfo, interactive: bool | None):
         self.cfg, self.main, self.world_size = cfg, dist.is_main, dist.world_size
-        self.writer = open_tensorboard(run_dir / "tensorboard") if self.main else None
+        self.writer = open_tensorboard(run_dir / "tensorboard", state.step) if self.main else None
+        if self.main:
+            drop_records_after(run_dir / "log.jsonl", state.step)
         # Open for the run's lifetime (appended every log_every steps); closed by close().
         self.file = open(run_dir / "log.jsonl", "a") if self.main else None  # noqa: SIM115
         self.progress = Progress(

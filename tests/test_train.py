@@ -192,6 +192,9 @@ def test_a_killed_run_resumed_under_the_time_budget_ends_bitwise_like_the_whole_
     assert (final["step"], final["total_steps"]) == (whole["step"], whole["total_steps"]) == (29, 29)
     assert final["budget"] == whole["budget"]
     assert_same_weights(whole, final)
+    # Steps 9 to 12 trained twice but are logged once, as the resumed run trained them.
+    steps = [json.loads(line)["step"] for line in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 29
 
 
 def test_ctrl_c_within_a_step_ends_that_step_with_a_checkpoint_and_resumes_exactly(
