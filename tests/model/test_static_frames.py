@@ -5,6 +5,7 @@ graph replays them."""
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -314,27 +315,50 @@ def test_cuda_graph_under_autocast_replays_after_the_autocast_region_closed():
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("fusion", [None, 0.5], ids=["nms", "nms+fusion"])
-def test_cuda_compiled_frame_in_a_graph_gives_the_default_detections(fusion):
+def test_cuda_compiled_frame_in_a_graph_replays_the_compiled_frame(fusion):
     """torch.compile(fullgraph=True) of the whole static frame (through the ops' fake
-    kernels), captured as a CUDA graph: no graph break, and the default path's boxes.
+    kernels), captured as a CUDA graph: no graph break, and the boxes of the same compiled
+    frame run outside a graph, which is what the capture must not change.
 
-    The compiled kernels fuse element-wise chains and round differently from the eager
-    ones (scores within 1e-4). Box fusion averages every candidate within an IoU of a kept
-    box, and the untrained model's boxes are metres long and overlap everywhere: one
-    candidate on the other side of that IoU moves a fused box by metres (the first H200 run
-    of this test, 2026-12-15). So with fusion the graph is held to the same compiled frame
-    run outside a graph (what the capture must not change), and without it to the default
-    path."""
+    Not held to the default path's boxes: the compiled kernels round differently (TF32
+    convolutions included), and the untrained model's boxes are metres long and overlap
+    everywhere, so NMS and box fusion flip on candidates at their IoU threshold (both
+    settings failed that way on an H200: 2026-12-15 with fusion, 2026-12-23 without). That
+    the compiled frame computes the default path's function is the next test's claim, on
+    the dense maps, where rounding stays rounding."""
     cfg = tiny_config(None, ["decode.score_threshold=0.0", f"decode.box_fusion_iou={fusion or 'null'}"])
     model = distinct_scores(eval_model(cfg))
-    default = Detector(model, cfg, "cuda")
+    reference = Detector(model, cfg, "cuda", capacity=20_000, compile_frame=True)
     compiled = Detector(model, cfg, "cuda", capacity=20_000, cuda_graph=True, compile_frame=True)
-    if fusion is None:
-        reference, tolerance = default, {"atol": 1e-3, "score_atol": 1e-4}
-    else:
-        reference = Detector(model, cfg, "cuda", capacity=20_000, compile_frame=True)
-        tolerance = {"atol": 1e-5, "score_atol": 1e-6}
     for seed in range(2):
-        prepared = default.prepare_points(make_frame(seed, num_pedestrians=1).points.cuda())
+        prepared = reference.prepare_points(make_frame(seed, num_pedestrians=1).points.cuda())
         want = reference.detect_batch([prepared])[0].to("cpu")
-        assert_same_boxes(want, compiled.detect_batch([prepared])[0].to("cpu"), **tolerance)
+        assert_same_boxes(want, compiled.detect_batch([prepared])[0].to("cpu"), atol=1e-5, score_atol=1e-6)
+    assert compiled._static[(1, None)].graph is not None
+
+
+@pytest.mark.cuda
+def test_cuda_compiled_masked_forward_gives_the_eager_maps():
+    """The masked forward compiled as one graph (fullgraph=True, our ops through their fake
+    kernels) computes the eager forward's head maps on a padded batch, TF32 off on both sides
+    so that the tolerance measures the fused kernels' rounding alone."""
+    cfg = tiny_config(None, [])
+    model = eval_model(cfg).cuda()
+    batch = two_frames(cfg)
+    points, point_batch, mask = (t.cuda() for t in padded_batch(batch, PADDING))
+    forward = lambda: model(points, point_batch, batch.batch_size, point_mask=mask)  # noqa: E731
+    tf32 = torch.backends.cudnn.allow_tf32
+    torch.backends.cudnn.allow_tf32 = False
+    try:
+        with torch.no_grad():
+            want = forward()
+            got = torch.compile(forward, fullgraph=True, dynamic=False)()
+    finally:
+        torch.backends.cudnn.allow_tf32 = tf32
+    compared = 0
+    for field in dataclasses.fields(want):
+        a, b = getattr(want, field.name), getattr(got, field.name)
+        if isinstance(a, torch.Tensor):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4, msg=lambda m, f=field.name: f"{f}: {m}")
+            compared += 1
+    assert compared >= 2
