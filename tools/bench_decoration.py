@@ -214,7 +214,9 @@ def stage_rows(
     points, batch = frames[0][0], frames[0][1]
     features, keep = static(points, batch)  # also creates the per-device constants before any capture
     want = eager(points, batch)
-    torch.testing.assert_close(features[keep], want, rtol=1e-5, atol=1e-5)
+    # CUDA sums the pillar statistics with atomics, in a different order on every run: the
+    # first H200 run of this check differed by 1.5e-5 on 3 of 4.5M features.
+    torch.testing.assert_close(features[keep], want, rtol=1e-4, atol=1e-4)
     peer_ms = median_ms(lambda k: eager(frames[k][0], frames[k][1]), device, sets, warmup, reps)
     floor = bytes_moved / (bandwidth * 1e9) * 1e3 if bandwidth else None
     variants = [("graph" if device.type == "cuda" else "static", static)]

@@ -20,7 +20,8 @@ that repeated runs do not measure the cache. For every preset:
 - one training step (forward, targets, loss, backward, Adam) at ``--train-batch`` frames in
   the preset's mixed precision: median time and peak memory (``max_memory_allocated``);
 - with ``--profile FILE``, the operators and kernels of 3 frames of every path and dtype
-  by device time (``torch.profiler``), appended to FILE;
+  by device time (``torch.profiler``), appended to FILE, after every timing (a profiled
+  process launches kernels more slowly afterwards);
 - FLOPs per frame (``torch.utils.flop_counter``: convolutions and matrix products) and the
   floor: FLOPs over the matrix rate measured here in the same dtype, and how far the
   measured latency is from it.
@@ -121,6 +122,7 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
             if args.compile:
                 variants.append(("cgraph", lambda dtype: static(dtype, cuda_graph=True, compile_frame=True)))
     variants = [(path, make_run) for path, make_run in variants if args.paths is None or path in args.paths]
+    to_profile = []  # (label, run): profiled after every timing (see below)
     for path, make_run in variants:
         for dtype_name in args.dtypes:
             dtype = DTYPES[dtype_name]
@@ -151,11 +153,7 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
             )
             # As measured, so that a job stopped by its time limit still shows what ran.
             print(f"  measured {preset} {path} {dtype_name}: {ms:.2f} ms", flush=True)
-            if args.profile:
-                # Kernels replayed from a CUDA graph are traced too (CUPTI), host gaps are not.
-                profile_to_file(
-                    lambda k, run=run: run(k % len(inputs)), 3, device, args.profile, f"{preset} {path} {dtype_name}"
-                )
+            to_profile.append((f"{preset} {path} {dtype_name}", run))
 
     for dtype_name in args.dtypes:
         dtype = DTYPES[dtype_name]
@@ -203,6 +201,13 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
         "frames_per_s": args.train_batch * 1e3 / step_ms,
         "peak_memory_mb": peak_memory_mb(device, lambda: train_step(0)),
     }
+    # Last, after every timing: once torch.profiler has traced CUDA, the process's later
+    # kernel launches are slower (the H200 job of 2026-12-23 timed the eager bf16 frame at
+    # 22.6 ms after profiling the fp32 one, 9.5 ms without). Kernels replayed from a CUDA
+    # graph are traced too (CUPTI), host gaps are not.
+    if args.profile:
+        for label, run in to_profile:
+            profile_to_file(lambda k, run=run: run(k % len(inputs)), 3, device, args.profile, label)
     return result
 
 

@@ -41,15 +41,20 @@ from pillar_od.data.build import build_dataset
 from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
 from pillar_od.distributed import DistInfo
-from pillar_od.profiling import profile_to_file, sync
+from pillar_od.profiling import sync
 
 SYNC_EVENTS = ("aten::_local_scalar_dense", "aten::nonzero", "cudaStreamSynchronize", "cudaDeviceSynchronize")
 
 
-def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, list[str]] = ("", [])) -> dict:
+def variant_overrides(args, variant: tuple[str, list[str]]) -> list[str]:
+    """``--batch``, then ``--set``, then the variant's own overrides."""
     overrides = [f"train.batch_size={args.batch}", *args.set] if args.batch else list(args.set)
-    overrides += variant[1]
-    cfg = load_config(preset, overrides)
+    return overrides + variant[1]
+
+
+def training_step(preset: str, args, device: torch.device, variant: tuple[str, list[str]]):
+    """The preset's (config, amp dtype, frames, training step ``step(k)``) on pre-collated batches."""
+    cfg = load_config(preset, variant_overrides(args, variant))
     amp = autocast_dtype(cfg.train.amp, device)
     val = build_dataset(cfg.data, "val")  # no augmentation: the same batches for every version
     frames = [val[i] for i in range(min(args.frames, len(val)))]
@@ -63,6 +68,14 @@ def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, li
     def step(k: int) -> None:
         training.train_step(state, batches[k % len(batches)], cfg, device, amp)
 
+    return cfg, amp, frames, step
+
+
+def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, list[str]] = ("", [])) -> dict:
+    """Times ``--iters`` steps of the preset with the variant's overrides (no profiling: see
+    :func:`profile_steps`)."""
+    cfg, amp, frames, step = training_step(preset, args, device, variant)
+    b = cfg.train.batch_size
     for k in range(args.warmup):
         step(k)
     sync(device)
@@ -78,7 +91,7 @@ def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, li
     result = {
         "preset": preset,
         "variant": variant[0],
-        "overrides": overrides,
+        "overrides": variant_overrides(args, variant),
         "batch": b,
         "dtype": str(amp).replace("torch.", "") if amp else "fp32",
         "points_per_frame": sum(f.points.shape[0] for f in frames) / len(frames),
@@ -86,16 +99,22 @@ def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, li
         "frames_per_s": b * 1e3 / step_ms,
         "peak_memory_mb": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
     }
-    if args.profile:
-        result["profile"] = profile_steps(step, args, device, f"{preset} {variant[0]}".strip())
     if args.loader:
         result["loader_frames_per_s"] = loader_pace(cfg, device, args.loader_batches)
     return result
 
 
-def profile_steps(step, args, device: torch.device, label: str) -> dict:
-    """``--profile-steps`` steps under torch.profiler: tables to ``--profile`` (appended)
-    and the host synchronisations per step."""
+def profile_steps(preset: str, args, device: torch.device, variant: tuple[str, list[str]]) -> dict:
+    """``--profile-steps`` steps of a fresh training state under torch.profiler: tables to
+    ``--profile`` (appended) and the host synchronisations per step. Run after every timing:
+    once the profiler has traced CUDA, the process launches kernels more slowly."""
+    # Imported here: a baseline tree timed without --profile may predate the helper.
+    from pillar_od.profiling import profile_to_file
+
+    label = f"{preset} {variant[0]}".strip()
+    _, _, _, step = training_step(preset, args, device, variant)
+    for k in range(max(args.warmup, 1)):
+        step(k)
     averages = profile_to_file(step, args.profile_steps, device, args.profile, label, args.profile_rows)
     counts = {e.key: e.count / args.profile_steps for e in averages if e.key in SYNC_EVENTS}
     with open(args.profile, "a") as handle:
@@ -159,11 +178,16 @@ def main(argv=None) -> int:
                 f"{label}: batch {r['batch']} {r['dtype']}, {r['points_per_frame']:.0f} points/frame: "
                 f"{r['step_ms']:.1f} ms/step, {r['frames_per_s']:.1f} frames/s, peak {mem}"
             )
-            if "profile" in r:
-                line += f"; syncs/step {r['profile']['syncs_per_step']}"
             if "loader_frames_per_s" in r:
                 line += f"; loader {r['loader_frames_per_s']:.1f} frames/s"
             print(line, flush=True)
+            if device.type == "cuda":
+                torch.cuda.empty_cache()  # the next variant's peak memory starts from its own state
+    if args.profile:
+        for r, (preset, variant) in zip(results, [(p, v) for p in args.preset for v in variants]):
+            r["profile"] = profile_steps(preset, args, device, variant)
+            label = f"{preset} [{variant[0]}]" if variant[0] else preset
+            print(f"{label}: syncs/step {r['profile']['syncs_per_step']}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
