@@ -71,7 +71,9 @@ def profile_to_file(
     sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     with open(path, "a") as handle:
         handle.write(f"## {label} ({runs} runs)\n\n")
-        handle.write(averages.table(sort_by=sort, row_limit=rows) + "\n")
+        # Full kernel names: a compiled frame's fused kernels are told apart only by their
+        # ends (``triton_poi_fused__native_batch_norm_..._relu_12``).
+        handle.write(averages.table(sort_by=sort, row_limit=rows, max_name_column_width=140) + "\n")
         handle.write(averages.table(sort_by="self_cpu_time_total", row_limit=rows) + "\n\n")
     return averages
 
