@@ -42,14 +42,15 @@ def two_frames(cfg):
     return batch_for(cfg.model, [make_frame(0, num_pedestrians=1), make_frame(1, num_pedestrians=1)])
 
 
-def assert_same_output(whole, chunked):
-    """Every tensor of the head's output agrees (the MLPs may round differently per row count)."""
+def assert_same_output(whole, chunked, tolerance: float = 1e-5):
+    """Every tensor of the head's output agrees within ``tolerance`` (absolute and relative:
+    the MLPs may round differently per row count)."""
     assert type(whole) is type(chunked)
     compared = 0
     for field in dataclasses.fields(whole):
         a, b = getattr(whole, field.name), getattr(chunked, field.name)
         if isinstance(a, torch.Tensor):
-            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=lambda m, f=field.name: f"{f}: {m}")
+            torch.testing.assert_close(b, a, rtol=tolerance, atol=tolerance, msg=lambda m, f=field.name: f"{f}: {m}")
             compared += 1
         else:
             assert a == b, field.name

@@ -5,7 +5,6 @@ graph replays them."""
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 
 import numpy as np
@@ -20,7 +19,7 @@ from ..operators import FROM_HOST, READ_BACK, OperatorLog
 from ..ops.geometry_oracle import clustered_detections
 from .conftest import tiny_config
 from .scenes import make_frame
-from .test_chunked_forward import eval_model, two_frames
+from .test_chunked_forward import assert_same_output, eval_model, two_frames
 
 # Keep every candidate (an untrained model scores low) and few of them (fast NMS).
 DECODE = ["decode.score_threshold=0.0", "decode.pre_nms_top_k=400"]
@@ -355,10 +354,4 @@ def test_cuda_compiled_masked_forward_gives_the_eager_maps():
             got = torch.compile(forward, fullgraph=True, dynamic=False)()
     finally:
         torch.backends.cudnn.allow_tf32 = tf32
-    compared = 0
-    for field in dataclasses.fields(want):
-        a, b = getattr(want, field.name), getattr(got, field.name)
-        if isinstance(a, torch.Tensor):
-            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4, msg=lambda m, f=field.name: f"{f}: {m}")
-            compared += 1
-    assert compared >= 2
+    assert_same_output(want, got, tolerance=1e-4)
