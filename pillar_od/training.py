@@ -381,14 +381,24 @@ def open_tensorboard(path: Path, resumed_at: int = 0):
     return SummaryWriter(str(path), purge_step=resumed_at + 1 if resumed_at else None)
 
 
+def _record_step(line: str) -> int | None:
+    """The step of one ``log.jsonl`` line; None for a line that is not a whole record (the
+    last one of a process killed while writing it)."""
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
 def drop_records_after(path: Path, step: int) -> None:
     """Rewrites the JSONL log ``path`` without its records of steps after ``step`` (a run
     resumed from the checkpoint of ``step`` trains and logs those steps again, so a killed
-    run's log would hold them twice). Atomic: a crash leaves the old or the new file."""
+    run's log would hold them twice) and without torn lines. Atomic: a crash leaves the old
+    or the new file."""
     if not path.is_file():
         return
     lines = path.read_text().splitlines(keepends=True)
-    kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
+    kept = [line for line in lines if (s := _record_step(line)) is not None and s <= step and line.endswith("\n")]
     if len(kept) == len(lines):
         return
     tmp = path.with_name(path.name + ".tmp")

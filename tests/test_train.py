@@ -197,6 +197,15 @@ def test_a_killed_run_resumed_under_the_time_budget_ends_bitwise_like_the_whole_
     assert steps == sorted(set(steps)) and steps[-1] == 29
 
 
+def test_resuming_drops_the_log_records_after_the_checkpoint_and_a_torn_last_line(tmp_path):
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps({"step": s, "loss": 1.0}) + "\n" for s in (4, 8, 12)) + '{"step": 16, "lo')
+    training.drop_records_after(log, 8)
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [4, 8]
+    training.drop_records_after(log, 8)  # nothing left to drop: unchanged
+    assert log.read_text().count("\n") == 2
+
+
 def test_ctrl_c_within_a_step_ends_that_step_with_a_checkpoint_and_resumes_exactly(
     tmp_path, monkeypatch, uninterrupted_budget_run
 ):
