@@ -167,11 +167,11 @@ def main(argv=None) -> int:
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(f"# training step, {name}, torch {torch.__version__}, code from {Path(training.__file__).parents[1]}")
-    results = []
+    measured = []  # (preset, variant, result), in the order timed
     for preset in args.preset:
         for variant in variants:
             r = bench_preset(preset, args, device, variant)
-            results.append(r)
+            measured.append((preset, variant, r))
             mem = f"{r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] is not None else "-"
             label = f"{preset} [{variant[0]}: {' '.join(variant[1])}]" if variant[0] else preset
             line = (
@@ -184,12 +184,12 @@ def main(argv=None) -> int:
             if device.type == "cuda":
                 torch.cuda.empty_cache()  # the next variant's peak memory starts from its own state
     if args.profile:
-        for r, (preset, variant) in zip(results, [(p, v) for p in args.preset for v in variants]):
+        for preset, variant, r in measured:
             r["profile"] = profile_steps(preset, args, device, variant)
             label = f"{preset} [{variant[0]}]" if variant[0] else preset
             print(f"{label}: syncs/step {r['profile']['syncs_per_step']}", flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        Path(args.json).write_text(json.dumps([r for _, _, r in measured], indent=2))
     return 0
 
 
