@@ -127,6 +127,15 @@ def load_table(name: str | Path) -> Table:
     )
 
 
+# Config fields added after GPU runs were recorded, each with the value that trains what the
+# code did before the field existed: at that value they are left out of a run's key, so that
+# finished runs keep their identity (and are still adopted across tables) when a field is
+# added. A field whose default changes what is trained must not be listed.
+KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
+    ("loss", "center_region"): 1.0,
+}
+
+
 @dataclass(frozen=True)
 class Run:
     """One (row, seed) training run and its directory."""
@@ -153,6 +162,9 @@ class Run:
         # their generator's settings inside it), and it differs between machines: a run
         # finished on one GPU machine is then still found by the next one's.
         config["data"]["synthetic"].pop("cache_dir", None)
+        for (section, name), neutral in KEY_NEUTRAL_DEFAULTS.items():
+            if config[section].get(name) == neutral:
+                del config[section][name]
         text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -529,6 +529,13 @@ class LossConfig:
     # Boxes with fewer LiDAR points than this are not learnt: their cells count neither as
     # positive nor as negative (the evaluator drops boxes without points likewise).
     min_box_points: int = 1
+    # The pillar head's positives: cells whose centre lies inside each learnable box scaled
+    # by this fraction in length and width about its centre. 1 is the paper's and the
+    # release's rule (every cell inside the box); below 1 the cells of the box's outer ring
+    # are negatives (FCOS's centre sampling), so that cells far from the centre are not
+    # taught to score high while regressing a distant centre. A box whose core holds no
+    # cell centre keeps the cell holding its centre (as a small box does at 1).
+    center_region: float = 1.0
     # Per regressed value weights of the SmoothL1 term: the six offsets (dx, dy, dz, dl, dw,
     # dh; the heading's values then weigh 1) or every value (those, then the heading form's);
     # empty: all 1.
@@ -543,6 +550,8 @@ class LossConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         _positive("smooth_l1_sigma", self.smooth_l1_sigma)
+        if not 0.0 < self.center_region <= 1.0:
+            raise ValueError(f"center_region must lie in (0, 1], got {self.center_region}")
         if any(not (w >= 0 and math.isfinite(w)) for w in self.code_weights):
             raise ValueError(f"code_weights must be finite and >= 0, got {list(self.code_weights)}")
 

@@ -234,3 +234,39 @@ def test_tables_named_together_train_as_one_pool_and_share_rows(tmp_path, monkey
     assert (out / "b" / "row0" / "seed0" / "same_as.txt").read_text().strip() == str(out / "a" / "row1" / "seed0")
     assert "| row0 | 1/1 |" in (out / "b" / "table.md").read_text()
     assert "| row1 | 1/1 |" in (out / "a" / "table.md").read_text()
+
+
+def test_a_field_at_its_key_neutral_value_leaves_the_run_key_unchanged():
+    from pillar_od.ablation import KEY_NEUTRAL_DEFAULTS
+
+    assert KEY_NEUTRAL_DEFAULTS[("loss", "center_region")] == 1.0
+    table = Table("t", "c", "VEHICLE", "synthetic_tiny", "synthetic_tiny", (Row("A"),))
+    run = plan(table, 1, Path("/nonexistent"))[0]
+    assert run.key("synthetic_tiny", ("loss.center_region=1.0",)) == run.key("synthetic_tiny")
+    assert run.key("synthetic_tiny", ("loss.center_region=0.5",)) != run.key("synthetic_tiny")
+
+
+def test_the_recorded_gpu_runs_still_match_their_configuration(tmp_path):
+    """docs/ablation_runs.tgz holds the finished GPU runs that later calls skip or adopt:
+    each one's recorded key must be the key its table row has now. A config field added
+    with a default that trains what was trained before belongs in KEY_NEUTRAL_DEFAULTS; a
+    change of what is trained makes those runs stale (rerun them, or drop them from the
+    archive)."""
+    import tarfile
+
+    from pillar_od.ablation import frame_cache_overrides, load_table
+
+    archive = Path(__file__).resolve().parents[1] / "docs" / "ablation_runs.tgz"
+    with tarfile.open(archive) as tar:
+        tar.extractall(tmp_path, filter="data")
+    root = tmp_path / "runs" / "ablations"
+    checked = 0
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        table = load_table(folder.name)
+        shared = frame_cache_overrides(table.preset, root)
+        for run in plan(table, 2, root):
+            recorded = run.directory / "key.txt"
+            if recorded.is_file():
+                assert recorded.read_text().strip() == run.key(table.preset, shared), run.directory
+                checked += 1
+    assert checked >= 20

@@ -8,7 +8,9 @@ logits ``[B, K, H, W]`` and regression ``[B, R, H, W]`` (R = :attr:`BoxCoder.cha
 ground-truth box of class k (rotated BEV test, ``pillar_ext.points_in_boxes(bev_only=True)``);
 when boxes overlap, the first containing box (lowest index in its frame) owns the cell. A
 learnable box that contains no cell centre (a pedestrian on a coarse grid) gets the cell
-holding its centre, if no other box owns it. No anchors, no IoU matching. Each positive cell
+holding its centre, if no other box owns it. No anchors, no IoU matching. With
+``loss.center_region`` below 1 (not the paper's rule) a learnable box owns only the cells
+inside its length and width scaled by that fraction; the rest of it is background. Each positive cell
 regresses its box relative to the cell centre (:class:`~pillar_od.task.box_coder.BoxCoder`).
 
 Cells count neither as positive nor as negative in the classification loss (weight 0) when
@@ -343,10 +345,14 @@ def assign_cell_targets(
     coder: BoxCoder,
     min_box_points: int = 1,
     z_top: torch.Tensor | None = None,
+    center_region: float = 1.0,
 ) -> CellTargets:
     """Targets of ``batch``'s ground truth on the output ``grid`` (x, y metres); see the
     module docstring for the rules. ``z_top [B, H * W]``: the head's highest returns, when
-    its z reference is the points'.
+    its z reference is the points'. ``center_region`` in (0, 1]: learnable boxes own only
+    the cells inside their length and width scaled by it about the centre (the rest of the
+    box is background; ``LossConfig.center_region``); boxes not learnt keep their full
+    extent, where cells are ignored.
 
     On a GPU all frames at once (one membership test over the batch's cells, see
     :data:`FRAME_LIFT`); the only host synchronisation is the count of positive cells."""
@@ -363,7 +369,12 @@ def assign_cell_targets(
     ignored = (box_class >= 0) & ~learnable
     box_batch = batch.box_batch.to(device)
 
-    owner = _batch_owners(cells3, boxes, box_batch, box_class >= 0, learnable, grid, b_count)
+    owning = boxes
+    if center_region != 1.0:
+        owning = boxes.clone()
+        scale = torch.where(learnable, center_region, 1.0).to(boxes.dtype)
+        owning[:, 3:5] *= scale[:, None]
+    owner = _batch_owners(cells3, owning, box_batch, box_class >= 0, learnable, grid, b_count)
     owned = owner >= 0
     box = owner.clamp(min=0)
     is_positive = owned & learnable[box] if boxes.shape[0] else owned
@@ -400,8 +411,9 @@ class PillarTask(DetectionTask):
     """Targets, loss and decoding of :class:`PillarHead`'s output."""
 
     def targets(self, output: PillarOutput, batch: Batch) -> CellTargets:
+        loss = self.config.loss
         return assign_cell_targets(
-            batch, output.grid, self.class_table, self.coder, self.config.loss.min_box_points, output.z_top
+            batch, output.grid, self.class_table, self.coder, loss.min_box_points, output.z_top, loss.center_region
         )
 
     def loss(self, output: PillarOutput, batch: Batch, targets: CellTargets | None = None) -> LossTerms:

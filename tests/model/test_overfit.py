@@ -41,6 +41,7 @@ def cropped_frame():
 # get a larger share of the gradient and the 120 steps suffice for most of the frame's boxes.
 HEADS = {
     "pillar": ([], 0.9),
+    "pillar_center_region": (["loss.center_region=0.5"], 0.9),
     "anchor": (["model.head.type=anchor"], 0.9),
     "point": (["model.head.type=point", "model.head.position_scale=metres"], 0.75),
 }

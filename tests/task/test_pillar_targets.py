@@ -55,10 +55,11 @@ def assign(
     heading="direct",
     ignore=None,
     grid=GRID,
+    center_region=1.0,
 ):
     batch = frames_with(boxes, labels, num_points, box_batch, batch_size, ignore)
     table = ClassTable(classes)
-    return assign_cell_targets(batch, grid, table, BoxCoder(table.priors, heading))
+    return assign_cell_targets(batch, grid, table, BoxCoder(table.priors, heading), center_region=center_region)
 
 
 def positive_cells(targets, frame=0):
@@ -142,6 +143,41 @@ def test_a_box_containing_no_cell_centre_gets_the_cell_holding_its_centre():
     assert positive_cells(t) == [(4, 4)]
     torch.testing.assert_close(t.boxes[0], torch.tensor(small))
     assert t.reg[0, 0] == pytest.approx((0.2 - 0.5) / math.hypot(0.6, 0.8))
+
+
+def test_a_center_region_keeps_the_central_cells_positive_and_makes_the_ring_background():
+    # x in (-3, 3), y in (-2, 2): 6 columns x 4 rows. Halved: x in (-1.5, 1.5) and y in
+    # (-1, 1) hold the centres -0.5 and 0.5 only.
+    car = [0.0, 0.0, 0.8, 6.0, 4.0, 1.6, 0.0]
+    assert positive_cells(assign([car])) == [(r, c) for r in range(2, 6) for c in range(1, 7)]
+    t = assign([car], center_region=0.5)
+    assert positive_cells(t) == [(3, 3), (3, 4), (4, 3), (4, 4)]
+    assert t.cls.sum() == 4 and t.cls[0, 2, 1, 0] == 0
+    assert (t.cls_weight == 1).all()  # the ring is background, not ignored
+    # The positives still regress the whole box.
+    torch.testing.assert_close(t.boxes, torch.tensor([car] * 4))
+
+
+def test_a_box_whose_center_region_holds_no_cell_centre_keeps_its_centre_cell():
+    # Halved, the 2 x 2 m box is x, y in (-0.5, 0.5): no centre strictly inside. Its centre
+    # (0, 0) lies in column 4 and row 4.
+    t = assign([[0.0, 0.0, 0.8, 2.0, 2.0, 1.6, 0.0]], center_region=0.5)
+    assert positive_cells(t) == [(4, 4)]
+    assert t.cls_weight[0, 3, 3] == 1 and t.cls[0, 3, 3, 0] == 0
+
+
+def test_boxes_not_learnt_stay_ignored_over_their_whole_extent_with_a_center_region():
+    t = assign([[0.0, 0.0, 0.0, 2.0, 2.0, 1.0, 0.0]], num_points=[0], center_region=0.5)
+    assert t.num_positives == 0
+    assert sorted(map(tuple, torch.nonzero(t.cls_weight[0] == 0).tolist())) == [(3, 3), (3, 4), (4, 3), (4, 4)]
+
+
+@pytest.mark.parametrize("value", [0.0, -0.5, 1.5])
+def test_the_center_region_must_lie_in_0_1(value):
+    from pillar_od.config import LossConfig
+
+    with pytest.raises(ValueError, match="center_region"):
+        LossConfig(center_region=value).validate()
 
 
 def test_the_centre_cell_fallback_never_takes_a_cell_owned_by_another_box():
@@ -313,6 +349,25 @@ def test_the_batched_assignment_equals_the_frame_by_frame_rules(seed, all_frames
     assert torch.equal(targets.boxes, batch.boxes[owners[order]])
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_a_center_region_gives_the_same_targets_on_both_paths_and_fewer_positives(seed, monkeypatch):
+    import pillar_od.task.pillar as pillar
+
+    batch = crowded_batch(seed)
+    table = ClassTable(VEHICLE)
+    coder = BoxCoder(table.priors, "direct")
+    full = assign_cell_targets(batch, GRID, table, coder)
+    per_frame = assign_cell_targets(batch, GRID, table, coder, center_region=0.5)
+    monkeypatch.setattr(pillar, "ALL_FRAMES_AT_ONCE_ON_CPU", True)
+    at_once = assign_cell_targets(batch, GRID, table, coder, center_region=0.5)
+    for name in ("cls", "cls_weight", "positive_index", "positive_class", "boxes", "reg"):
+        assert torch.equal(getattr(at_once, name), getattr(per_frame, name)), name
+    assert 0 < per_frame.num_positives < full.num_positives
+    # Central cells are cells of the whole box (in these scenes; a small box's fallback
+    # centre cell need not be).
+    assert set(per_frame.positive_index.tolist()) <= set(full.positive_index.tolist())
+
+
 def test_two_tiny_boxes_wanting_one_cell_give_it_to_the_first():
     boxes = [[0.5, 0.5, 0.5, 0.2, 0.2, 1.0, 0.0], [0.6, 0.6, 0.5, 0.2, 0.2, 1.0, 0.0]]
     targets = assign(boxes)
@@ -321,13 +376,14 @@ def test_two_tiny_boxes_wanting_one_cell_give_it_to_the_first():
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("center_region", [1.0, 0.5])
 @pytest.mark.parametrize("seed", range(3))
-def test_the_cuda_assignment_equals_the_cpu_one(seed):
+def test_the_cuda_assignment_equals_the_cpu_one(seed, center_region):
     batch = crowded_batch(seed)
     table = ClassTable(VEHICLE)
     coder = BoxCoder(table.priors, "direct")
-    cpu = assign_cell_targets(batch, GRID, table, coder)
-    cuda = assign_cell_targets(batch.to("cuda"), GRID, table, coder)
+    cpu = assign_cell_targets(batch, GRID, table, coder, center_region=center_region)
+    cuda = assign_cell_targets(batch.to("cuda"), GRID, table, coder, center_region=center_region)
     for name in ("cls", "cls_weight", "positive_index", "positive_class", "boxes"):
         assert torch.equal(getattr(cuda, name).cpu(), getattr(cpu, name)), name
     torch.testing.assert_close(cuda.reg.cpu(), cpu.reg)
