@@ -534,7 +534,9 @@ class LossConfig:
     # release's rule (every cell inside the box); below 1 the cells of the box's outer ring
     # are negatives (FCOS's centre sampling), so that cells far from the centre are not
     # taught to score high while regressing a distant centre. A box whose core holds no
-    # cell centre keeps the cell holding its centre (as a small box does at 1).
+    # cell centre keeps the cell holding its centre (as a small box does at 1). Pillar head
+    # only: the anchor head matches by IoU, and a point head's LiDAR points lie on a box's
+    # surface, near its edges, so a central region would leave it few foreground points.
     center_region: float = 1.0
     # Per regressed value weights of the SmoothL1 term: the six offsets (dx, dy, dz, dl, dw,
     # dh; the heading's values then weigh 1) or every value (those, then the heading form's);
