@@ -683,6 +683,11 @@ class Config:
                 f"model.point_features is {self.model.point_features} but the {self.data.dataset} dataset "
                 f"yields {len(features)} point feature(s) after x, y, z ({', '.join(features) or 'none'})"
             )
+        if self.loss.center_region != 1.0 and self.model.head.type != "pillar":
+            raise ValueError(
+                f"loss.center_region ({self.loss.center_region}) applies to the pillar head only, "
+                f"not {self.model.head.type!r}; leave it at 1"
+            )
 
 
 def preset_path(name_or_path: str | Path) -> Path:

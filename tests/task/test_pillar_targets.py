@@ -180,6 +180,15 @@ def test_the_center_region_must_lie_in_0_1(value):
         LossConfig(center_region=value).validate()
 
 
+@pytest.mark.parametrize("head", ["anchor", "point"])
+def test_a_center_region_is_refused_for_heads_it_does_not_apply_to(head):
+    from pillar_od.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="pillar head only"):
+        load_config(None, [f"model.head.type={head}", "loss.center_region=0.5"])
+    load_config(None, [f"model.head.type={head}", "loss.center_region=1.0"])
+
+
 def test_the_centre_cell_fallback_never_takes_a_cell_owned_by_another_box():
     big = [0.0, 0.0, 0.0, 2.0, 2.0, 1.0, 0.0]  # owns cells (3, 3), (3, 4), (4, 3), (4, 4)
     small = [0.2, 0.3, 0.0, 0.4, 0.4, 1.0, 0.0]  # inside big, contains no centre; its cell is big's
