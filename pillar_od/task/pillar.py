@@ -10,8 +10,9 @@ when boxes overlap, the first containing box (lowest index in its frame) owns th
 learnable box that contains no cell centre (a pedestrian on a coarse grid) gets the cell
 holding its centre, if no other box owns it. No anchors, no IoU matching. With
 ``loss.center_region`` below 1 (not the paper's rule) a learnable box owns only the cells
-inside its length and width scaled by that fraction; the rest of it is background. Each positive cell
-regresses its box relative to the cell centre (:class:`~pillar_od.task.box_coder.BoxCoder`).
+inside its length and width scaled by that fraction; the rest of it is background. Each
+positive cell regresses its box relative to the cell centre
+(:class:`~pillar_od.task.box_coder.BoxCoder`).
 
 Cells count neither as positive nor as negative in the classification loss (weight 0) when
 they are inside a box with fewer than ``loss.min_box_points`` LiDAR points (such boxes
