@@ -269,4 +269,4 @@ def test_the_recorded_gpu_runs_still_match_their_configuration(tmp_path):
             if recorded.is_file():
                 assert recorded.read_text().strip() == run.key(table.preset, shared), run.directory
                 checked += 1
-    assert checked >= 20
+    assert checked >= 40
