@@ -17,13 +17,11 @@ from ..model.scenes import make_frame
 TWO_CLASSES = ["model.classes=[{name: vehicle, center_z: 0.75}, {name: pedestrian, center_z: 0.9}]"]
 
 
-@pytest.mark.parametrize("head", sorted(HEAD_TYPES))
-def test_a_few_steps_lower_the_loss_and_the_output_decodes(head):
-    torch.manual_seed(0)
-    cfg = tiny_config(None, [f"model.head.type={head}", "decode.score_threshold=0.0", *TWO_CLASSES])
+def check_trains_and_decodes(cfg, batch, labels: set[int]) -> None:
+    """Ten Adam steps on ``batch`` lower the loss by 10%, and the model's output decodes
+    into well-formed, score-sorted detections of the ``labels`` for every frame."""
     model = PillarOD(cfg.model)
     task = build_task(cfg)
-    batch = collate([make_frame(0, num_pedestrians=2), make_frame(1, num_pedestrians=2)])
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(10):
@@ -38,13 +36,41 @@ def test_a_few_steps_lower_the_loss_and_the_output_decodes(head):
     model.eval()
     with torch.no_grad():
         detections = task.predict(model(batch.points, batch.point_batch, batch.batch_size))
-    assert len(detections) == 2
+    assert len(detections) == batch.batch_size
     for found in detections:
         assert 0 < len(found) <= cfg.decode.max_boxes
         assert found.boxes.shape == (len(found), 7) and torch.isfinite(found.boxes).all()
         assert bool((found.boxes[:, 3:6] > 0).all())
         assert bool((found.scores[:-1] >= found.scores[1:]).all())
-        assert set(found.labels.tolist()) <= {TYPE_VEHICLE, TYPE_PEDESTRIAN}
+        assert set(found.labels.tolist()) <= labels
+
+
+@pytest.mark.parametrize("head", sorted(HEAD_TYPES))
+def test_a_few_steps_lower_the_loss_and_the_output_decodes(head):
+    torch.manual_seed(0)
+    cfg = tiny_config(None, [f"model.head.type={head}", "decode.score_threshold=0.0", *TWO_CLASSES])
+    batch = collate([make_frame(0, num_pedestrians=2), make_frame(1, num_pedestrians=2)])
+    check_trains_and_decodes(cfg, batch, {TYPE_VEHICLE, TYPE_PEDESTRIAN})
+
+
+@pytest.mark.parametrize(
+    "preset, views, head, interpolation",
+    [("pointpillars", [], "anchor", "bilinear"), ("mvf", ["bev", "spv"], "anchor", "nearest")],
+)
+def test_the_paper_baselines_train_and_decode(preset, views, head, interpolation):
+    """configs/pointpillars.yaml and configs/mvf.yaml (Table 1's baselines) at test size:
+    their structure is kept (views, head, projection; PointPillars' decoration without view
+    CNNs), a few steps lower the loss, and the output decodes."""
+    torch.manual_seed(0)
+    # make_frame's sensor sits at the frame origin, 1 m above its ground.
+    spherical = "model.spherical={sensor_height: 0.0, inclination_range_deg: [60, 130]}"
+    cfg = tiny_config(preset, ["decode.score_threshold=0.0", spherical])
+    assert list(cfg.model.views) == views
+    assert cfg.model.head.type == head and cfg.model.interpolation == interpolation
+    if preset == "pointpillars":
+        assert list(cfg.model.decoration.views) == ["bev"]
+    batch = collate([make_frame(0, num_pedestrians=0), make_frame(1, num_pedestrians=0)])
+    check_trains_and_decodes(cfg, batch, {TYPE_VEHICLE})
 
 
 @pytest.mark.parametrize("head", sorted(HEAD_TYPES))
