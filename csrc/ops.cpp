@@ -42,6 +42,8 @@ TORCH_LIBRARY(pillar_ext, m) {
   m.def("scatter_max(Tensor src, Tensor index, SymInt num_segments) -> (Tensor, Tensor)");
   // grad_src [N, C]: grad_src[i, c] = grad_out[index[i], c] if argmax[index[i], c] == i else 0.
   m.def("scatter_max_backward(Tensor grad_out, Tensor argmax, Tensor index) -> Tensor");
+  // The same out [S, C] without argmax (inference): not differentiable.
+  m.def("scatter_max_values(Tensor src, Tensor index, SymInt num_segments) -> Tensor");
 
   // Pillar -> point sampling; mode is "bilinear" or "nearest". out [N, C].
   m.def("bilinear_gather(Tensor grid, Tensor coords, Tensor batch_index, str mode) -> Tensor");

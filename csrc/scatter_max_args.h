@@ -15,15 +15,15 @@ inline void check_scatter_index(const at::Tensor& index, int64_t rows, const cha
               "), got ", index.size(0));
 }
 
+// op: the name the messages give ("scatter_max" or "scatter_max_values").
 inline void check_scatter_max_args(const at::Tensor& src, const at::Tensor& index,
-                                   int64_t num_segments) {
-  TORCH_CHECK(src.dim() == 2, "scatter_max: src must be 2-D [N, C], got shape ", src.sizes());
-  TORCH_CHECK(at::isFloatingType(src.scalar_type()),
-              "scatter_max: src must be float16, bfloat16, float32 or float64, got ",
-              src.scalar_type());
-  TORCH_CHECK(num_segments >= 0, "scatter_max: num_segments must be >= 0, got ", num_segments);
-  check_scatter_index(index, src.size(0), "scatter_max");
-  TORCH_CHECK(src.device() == index.device(), "scatter_max: src and index must be on one device, ",
+                                   int64_t num_segments, const char* op) {
+  TORCH_CHECK(src.dim() == 2, op, ": src must be 2-D [N, C], got shape ", src.sizes());
+  TORCH_CHECK(at::isFloatingType(src.scalar_type()), op,
+              ": src must be float16, bfloat16, float32 or float64, got ", src.scalar_type());
+  TORCH_CHECK(num_segments >= 0, op, ": num_segments must be >= 0, got ", num_segments);
+  check_scatter_index(index, src.size(0), op);
+  TORCH_CHECK(src.device() == index.device(), op, ": src and index must be on one device, ",
               "got ", src.device(), " and ", index.device());
 }
 

@@ -3,7 +3,8 @@
 Six ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fake kernel for
 ``torch.compile`` and, where differentiable, autograd:
 
-- :func:`scatter_max`: point -> pillar pooling by maximum (with argmax).
+- :func:`scatter_max`: point -> pillar pooling by maximum (with argmax);
+  :func:`scatter_max_values`: the maximum alone, for inference (its own schema op).
 - :func:`bilinear_gather`: pillar -> point sampling (bilinear or nearest).
 - :func:`box_iou_bev`, :func:`box_iou_3d`: rotated-box IoU.
 - :func:`nms_rotated`, :func:`batched_nms_rotated`: greedy rotated NMS (``padded=True``:
@@ -24,7 +25,7 @@ from .ops.box_iou import box_iou_3d, box_iou_bev
 from .ops.nms_rotated import batched_nms_rotated, nms_rotated
 from .ops.pillar_statistics import pillar_statistics
 from .ops.points_in_boxes import points_in_boxes
-from .ops.scatter_max import scatter_max
+from .ops.scatter_max import scatter_max, scatter_max_values
 
 
 def has_compiled_ops() -> bool:
@@ -51,4 +52,5 @@ __all__ = [
     "pillar_statistics",
     "points_in_boxes",
     "scatter_max",
+    "scatter_max_values",
 ]

@@ -23,6 +23,7 @@ BUILD_HINT = "build it with `pip install --no-build-isolation -e .` in the sourc
 OP_NAMES = (
     "scatter_max",
     "scatter_max_backward",
+    "scatter_max_values",
     "bilinear_gather",
     "bilinear_gather_backward",
     "box_iou",

@@ -97,6 +97,15 @@ def peer_scatter_max(src: torch.Tensor, index: torch.Tensor, num_segments: int):
     return out[:num_segments].masked_fill(empty, 0), argmax[:num_segments].masked_fill(empty, -1)
 
 
+def peer_scatter_max_values(src: torch.Tensor, index: torch.Tensor, num_segments: int) -> torch.Tensor:
+    """The values alone with torch: scatter_reduce "amax" into -inf, then 0 where empty."""
+    n, c = src.shape
+    seg = torch.where(index >= 0, index, num_segments).unsqueeze(1).expand(n, c)
+    init = torch.full((num_segments + 1, c), float("-inf"), dtype=src.dtype, device=src.device)
+    out = init.scatter_reduce(0, seg, src, "amax", include_self=True)[:num_segments]
+    return out.masked_fill(out == float("-inf"), 0)
+
+
 def peer_gather(grid: torch.Tensor, coords: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
     """What a user writes with torch alone: normalise, grid_sample a 1 x N "image", and
     transpose the result to [N, C]."""
@@ -165,6 +174,7 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
     feats_b, index_b = points * channels * f32, points * i64
     pillars_b = cells * channels * (f32 + i64)  # out and argmax
     max_fwd_b = feats_b + index_b + pillars_b
+    values_fwd_b = feats_b + index_b + cells * channels * f32  # out only
     max_bwd_b = pillars_b + index_b + feats_b  # grad_out and argmax read, grad_src written
     grid_b, coords_b = cells * channels * f32, points * 2 * f32
     gather_fwd_b = grid_b + coords_b + feats_b
@@ -172,6 +182,12 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
 
     def peer_max(k):
         return peer_scatter_max(scenes[k].feats, scenes[k].index, cells)
+
+    def ours_values(k):
+        return pillar_ext.scatter_max_values(scenes[k].feats, scenes[k].index, cells, check_index=False)
+
+    def peer_values(k):
+        return peer_scatter_max_values(scenes[k].feats, scenes[k].index, cells)
 
     def ref_max(k):
         return scatter_max_reference(scenes[k].feats, scenes[k].index, cells)
@@ -191,6 +207,10 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
         Case("scatter_max fwd", size, ours_max, peer_max, peer_max_name, max_fwd_b),
         Case("scatter_max fwd+bwd", size, ours_max_bwd, peer_max_bwd, peer_max_name, max_fwd_b + max_bwd_b),
         Case("scatter_max fwd", size, ours_max, ref_max, "our reference", max_fwd_b),
+        # Inference keeps no argmax: against torch's values-only scatter and against our own
+        # scatter_max (what the model ran before), on the floor of the values alone.
+        Case("scatter_max_values fwd", size, ours_values, peer_values, "scatter_reduce amax", values_fwd_b),
+        Case("scatter_max_values fwd", size, ours_values, ours_max, "our scatter_max (with argmax)", values_fwd_b),
         Case("scatter_max fwd+bwd", size, ours_max_bwd, ref_max_bwd, "our reference", max_fwd_b + max_bwd_b),
         Case("bilinear_gather fwd", size, ours_gather, peer_gather_fwd, peer_gather_name, gather_fwd_b),
         Case(

@@ -1,4 +1,5 @@
-// scatter_max on the CPU: per-segment, per-channel maximum with the winning row.
+// scatter_max on the CPU: per-segment, per-channel maximum with the winning row;
+// scatter_max_values: the same maximum without the row (inference: no argmax to write).
 //
 // Forward: a counting sort groups the rows by segment (CSR: segment s owns
 // order[start[s] .. start[s + 1]) with its rows in increasing order), then segments are
@@ -58,14 +59,15 @@ inline bool is_nan(T v) {
   return v != v;
 }
 
-// The maximum of rows[0 .. count) of src into out[C], their winning rows into argmax[C].
-template <typename scalar_t>
+// The maximum of rows[0 .. count) of src into out[C], their winning rows into argmax[C]
+// when kArgmax (argmax is unused otherwise). Values are the same either way.
+template <bool kArgmax, typename scalar_t>
 void segment_max(const scalar_t* src, int64_t channels, const int64_t* rows, int64_t count,
                  scalar_t* out, int64_t* argmax) {
   if (count == 0) {
     for (int64_t c = 0; c < channels; ++c) {
       out[c] = scalar_t(0);
-      argmax[c] = -1;
+      if constexpr (kArgmax) argmax[c] = -1;
     }
     return;
   }
@@ -73,7 +75,7 @@ void segment_max(const scalar_t* src, int64_t channels, const int64_t* rows, int
   const scalar_t* row = src + first * channels;
   for (int64_t c = 0; c < channels; ++c) {
     out[c] = row[c];
-    argmax[c] = first;
+    if constexpr (kArgmax) argmax[c] = first;
   }
   for (int64_t k = 1; k < count; ++k) {
     const int64_t r = rows[k];
@@ -85,41 +87,56 @@ void segment_max(const scalar_t* src, int64_t channels, const int64_t* rows, int
       // Equal values keep the earlier, lower row.
       const bool take = v > best || (is_nan(v) && !is_nan(best));
       out[c] = take ? v : best;
-      argmax[c] = take ? r : argmax[c];
+      if constexpr (kArgmax) argmax[c] = take ? r : argmax[c];
     }
   }
 }
 
-std::tuple<at::Tensor, at::Tensor> scatter_max_cpu(const at::Tensor& src, const at::Tensor& index,
-                                                   int64_t num_segments) {
-  check_scatter_max_args(src, index, num_segments);
+// Both forwards: group the rows by segment, then one segment_max per segment in parallel.
+// argmax is written only when kArgmax.
+template <bool kArgmax>
+void scatter_max_into(const at::Tensor& src, const at::Tensor& index, int64_t num_segments,
+                      at::Tensor& out, int64_t* argmax) {
   const int64_t rows = src.size(0);
   const int64_t channels = src.size(1);
-
-  at::Tensor out = at::empty({num_segments, channels}, src.options());
-  at::Tensor argmax = at::empty({num_segments, channels}, src.options().dtype(at::kLong));
   // Grouping also checks every index, so it runs even when the outputs are empty.
   const at::Tensor idx = index.contiguous();
   std::vector<int64_t> start, order;
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_cpu_group", [&] {
     group_rows_by_segment(idx.data_ptr<index_t>(), rows, num_segments, start, order);
   });
-  if (num_segments == 0 || channels == 0) return {out, argmax};
+  if (num_segments == 0 || channels == 0) return;
 
   const at::Tensor src_c = src.contiguous();
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, src.scalar_type(), "scatter_max_cpu", [&] {
         const scalar_t* src_p = src_c.data_ptr<scalar_t>();
         scalar_t* out_p = out.data_ptr<scalar_t>();
-        int64_t* arg_p = argmax.data_ptr<int64_t>();
         at::parallel_for(0, num_segments, grain_rows(channels), [&](int64_t s0, int64_t s1) {
           for (int64_t s = s0; s < s1; ++s) {
-            segment_max(src_p, channels, order.data() + start[s], start[s + 1] - start[s],
-                        out_p + s * channels, arg_p + s * channels);
+            segment_max<kArgmax>(src_p, channels, order.data() + start[s],
+                                 start[s + 1] - start[s], out_p + s * channels,
+                                 kArgmax ? argmax + s * channels : nullptr);
           }
         });
       });
+}
+
+std::tuple<at::Tensor, at::Tensor> scatter_max_cpu(const at::Tensor& src, const at::Tensor& index,
+                                                   int64_t num_segments) {
+  check_scatter_max_args(src, index, num_segments, "scatter_max");
+  at::Tensor out = at::empty({num_segments, src.size(1)}, src.options());
+  at::Tensor argmax = at::empty({num_segments, src.size(1)}, src.options().dtype(at::kLong));
+  scatter_max_into<true>(src, index, num_segments, out, argmax.data_ptr<int64_t>());
   return {out, argmax};
+}
+
+at::Tensor scatter_max_values_cpu(const at::Tensor& src, const at::Tensor& index,
+                                  int64_t num_segments) {
+  check_scatter_max_args(src, index, num_segments, "scatter_max_values");
+  at::Tensor out = at::empty({num_segments, src.size(1)}, src.options());
+  scatter_max_into<false>(src, index, num_segments, out, nullptr);
+  return out;
 }
 
 at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax,
@@ -164,5 +181,6 @@ at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor
 
 TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
   m.impl("scatter_max", &pillar_ext::scatter_max_cpu);
+  m.impl("scatter_max_values", &pillar_ext::scatter_max_values_cpu);
   m.impl("scatter_max_backward", &pillar_ext::scatter_max_backward_cpu);
 }

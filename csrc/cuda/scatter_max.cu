@@ -1,4 +1,5 @@
-// scatter_max on CUDA: per-segment, per-channel maximum with the winning row.
+// scatter_max on CUDA: per-segment, per-channel maximum with the winning row;
+// scatter_max_values: the same maximum without the row (inference).
 //
 // float16 / bfloat16 / float32, one atomic pass. Each (row i, channel c) forms the 64-bit key
 //     order_key(src[i, c]) << 32 | (0xFFFFFFFF - i)
@@ -23,8 +24,19 @@
 //
 // Backward: a gather, grad_src[i, c] = argmax[s, c] == i ? grad_out[s, c] : 0 with
 // s = index[i]; no atomics, no zero-fill, deterministic.
+//
+// scatter_max_values, every dtype: out itself is the accumulator, so there is no key buffer
+// and no decode pass (those are most of scatter_max's traffic over a canvas: 8-byte keys
+// written and read at every cell and channel).
+//   1. occupied[s] as above
+//   2. out = -inf where occupied (every value, NaN included, beats or ties it), 0 elsewhere
+//   3. every element raises its entry by a compare-and-swap loop on the element's own 16,
+//      32 or 64 bits, only while it beats what the entry holds (NaN beats numbers, -0 is
+//      stored as +0, as scatter_max's keys do). 16-bit atomicCAS needs sm_70.
+// The values equal scatter_max's on CUDA (a NaN's payload aside).
 
 #include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/full.h>
@@ -35,6 +47,7 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <cstring>
 
 #include "../scatter_max_args.h"
 #include "launch.cuh"
@@ -185,6 +198,81 @@ __global__ void scatter_max_backward_kernel(const scalar_t* __restrict__ grad_ou
   }
 }
 
+// The unsigned type CUDA's atomicCAS takes for a scalar of each dtype, and the moves
+// between a scalar and its bits.
+template <typename scalar_t>
+struct Bits;
+template <>
+struct Bits<double> {
+  using type = unsigned long long;
+};
+template <>
+struct Bits<float> {
+  using type = unsigned int;
+};
+template <>
+struct Bits<c10::Half> {
+  using type = unsigned short;
+};
+template <>
+struct Bits<c10::BFloat16> {
+  using type = unsigned short;
+};
+
+template <typename scalar_t>
+__device__ __forceinline__ typename Bits<scalar_t>::type to_bits(scalar_t v) {
+  typename Bits<scalar_t>::type b;
+  memcpy(&b, &v, sizeof(b));
+  return b;
+}
+
+template <typename scalar_t>
+__device__ __forceinline__ scalar_t from_bits(typename Bits<scalar_t>::type b) {
+  scalar_t v;
+  memcpy(&v, &b, sizeof(b));
+  return v;
+}
+
+// v replaces best: strictly greater, or the first NaN (nothing replaces a NaN).
+template <typename T>
+__device__ __forceinline__ bool beats(T v, T best) {
+  return v > best || (v != v && best == best);
+}
+
+template <typename scalar_t>
+__global__ void init_values_kernel(const uint8_t* __restrict__ occupied, int64_t segments,
+                                   int64_t channels, scalar_t* __restrict__ out) {
+  const scalar_t lowest = static_cast<scalar_t>(__int_as_float(0xff800000));  // -inf
+  for (int64_t s = first_row(); s < segments; s += row_stride()) {
+    const scalar_t start = occupied[s] ? lowest : scalar_t(0);
+    for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) out[s * channels + c] = start;
+  }
+}
+
+template <typename scalar_t, typename index_t>
+__global__ void max_values_cas_kernel(const scalar_t* __restrict__ src,
+                                      const index_t* __restrict__ index, int64_t rows,
+                                      int64_t channels, int64_t segments, scalar_t* out) {
+  using bits_t = typename Bits<scalar_t>::type;
+  using acc_t = at::opmath_type<scalar_t>;
+  for (int64_t i = first_row(); i < rows; i += row_stride()) {
+    const int64_t s = index[i];
+    if (s < 0 || s >= segments) continue;
+    const scalar_t* row = src + i * channels;
+    bits_t* dst = reinterpret_cast<bits_t*>(out + s * channels);
+    for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) {
+      const acc_t v = static_cast<acc_t>(row[c]);
+      const bits_t want = to_bits(v == acc_t(0) ? scalar_t(0) : row[c]);  // -0 -> +0
+      bits_t seen = dst[c];  // may be stale: the CAS below returns the current bits
+      while (beats(v, static_cast<acc_t>(from_bits<scalar_t>(seen)))) {
+        const bits_t before = atomicCAS(dst + c, seen, want);
+        if (before == seen) break;
+        seen = before;
+      }
+    }
+  }
+}
+
 // The dtypes of the one-pass path (a 32-bit order key fits beside the row).
 #define ONE_PASS_TYPES(...)                    \
   AT_DISPATCH_CASE(at::kHalf, __VA_ARGS__)     \
@@ -198,7 +286,7 @@ dim3 flat_blocks(int64_t count, int threads) {
 
 std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const at::Tensor& index,
                                                     int64_t num_segments) {
-  check_scatter_max_args(src, index, num_segments);
+  check_scatter_max_args(src, index, num_segments, "scatter_max");
   const int64_t rows = src.size(0);
   const int64_t channels = src.size(1);
   const bool f64 = src.scalar_type() == at::kDouble;
@@ -264,6 +352,44 @@ std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const
   return {out, argmax};
 }
 
+at::Tensor scatter_max_values_cuda(const at::Tensor& src, const at::Tensor& index,
+                                   int64_t num_segments) {
+  check_scatter_max_args(src, index, num_segments, "scatter_max_values");
+  const int64_t rows = src.size(0);
+  const int64_t channels = src.size(1);
+  c10::cuda::CUDAGuard guard(src.device());
+  at::Tensor out = at::empty({num_segments, channels}, src.options());
+  if (num_segments * channels == 0) return out;
+
+  const at::Tensor src_c = src.contiguous();
+  const at::Tensor idx = index.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  const RowLaunch by_row = row_launch(rows, channels);
+  const RowLaunch by_segment = row_launch(num_segments, channels);
+  at::Tensor occupied = at::zeros({num_segments}, src.options().dtype(at::kByte));
+  uint8_t* occ_p = occupied.data_ptr<uint8_t>();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_values_cuda_index", [&] {
+    const index_t* idx_p = idx.data_ptr<index_t>();
+    if (rows > 0) {
+      mark_occupied_kernel<index_t>
+          <<<flat_blocks(rows, 256), 256, 0, stream>>>(idx_p, rows, num_segments, occ_p);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+    AT_DISPATCH_FLOATING_TYPES_AND2(
+        at::kHalf, at::kBFloat16, src.scalar_type(), "scatter_max_values_cuda", [&] {
+          scalar_t* out_p = out.data_ptr<scalar_t>();
+          init_values_kernel<scalar_t><<<by_segment.grid, by_segment.block, 0, stream>>>(
+              occ_p, num_segments, channels, out_p);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+          if (rows == 0) return;
+          max_values_cas_kernel<scalar_t, index_t><<<by_row.grid, by_row.block, 0, stream>>>(
+              src_c.data_ptr<scalar_t>(), idx_p, rows, channels, num_segments, out_p);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        });
+  });
+  return out;
+}
+
 at::Tensor scatter_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor& argmax,
                                      const at::Tensor& index) {
   check_scatter_max_backward_args(grad_out, argmax, index);
@@ -297,5 +423,6 @@ at::Tensor scatter_max_backward_cuda(const at::Tensor& grad_out, const at::Tenso
 
 TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) {
   m.impl("scatter_max", &pillar_ext::scatter_max_cuda);
+  m.impl("scatter_max_values", &pillar_ext::scatter_max_values_cuda);
   m.impl("scatter_max_backward", &pillar_ext::scatter_max_backward_cuda);
 }

@@ -1,4 +1,5 @@
-"""``scatter_max``: point -> pillar pooling by maximum."""
+"""``scatter_max``: point -> pillar pooling by maximum; ``scatter_max_values``: the same
+maximum without its argmax, for inference."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import torch
 
 from .. import _loader
 from .._loader import use_compiled
-from ..reference.scatter_max import scatter_max_reference
+from ..reference.scatter_max import scatter_max_reference, scatter_max_values_reference
 from ._checks import FLOAT_DTYPES, INDEX_DTYPES, check_length, check_same_device, check_tensor, validating
 
 
@@ -35,6 +36,40 @@ def scatter_max(
 
     Gradient: each output gradient flows to its argmax row only; ``index`` gets none.
     """
+    _check_arguments(src, index, num_segments, check_index)
+    if use_compiled("scatter_max", src.device):
+        # The kernels take int32 and int64 indices as they are.
+        return torch.ops.pillar_ext.scatter_max(src, index, num_segments)
+    return scatter_max_reference(src, index.long(), num_segments)
+
+
+def scatter_max_values(
+    src: torch.Tensor, index: torch.Tensor, num_segments: int, *, check_index: bool = True
+) -> torch.Tensor:
+    """``scatter_max(src, index, num_segments)[0]`` without the argmax, for inference.
+
+    Arguments, the output and its NaN, tie and empty-segment rules as in
+    :func:`scatter_max`; on each device the values are the ones :func:`scatter_max` gives
+    there (bit for bit, except a NaN's payload). Keeping no argmax is what makes it cheaper:
+    on CUDA the output is its own accumulator (no 64-bit key buffer over every segment and
+    channel, no decode pass); on the CPU the argmax writes go.
+
+    Not differentiable: a ``src`` that requires a gradient while grad mode is on is refused
+    (ValueError); use :func:`scatter_max` there.
+    """
+    _check_arguments(src, index, num_segments, check_index)
+    if src.requires_grad and torch.is_grad_enabled():
+        raise ValueError(
+            "scatter_max_values has no gradient (it keeps no argmax), but src requires one; "
+            "use scatter_max, or call it under torch.no_grad()"
+        )
+    if use_compiled("scatter_max_values", src.device):
+        return torch.ops.pillar_ext.scatter_max_values(src, index, num_segments)
+    return scatter_max_values_reference(src, index.long(), num_segments)
+
+
+def _check_arguments(src: torch.Tensor, index: torch.Tensor, num_segments: int, check_index: bool) -> None:
+    """The checks both functions make (ValueError naming the argument)."""
     check_tensor("src", src, dims=2, dtypes=FLOAT_DTYPES)
     check_tensor("index", index, dims=1, dtypes=INDEX_DTYPES)
     check_length("index", index, src.shape[0], "src")
@@ -45,10 +80,6 @@ def scatter_max(
         top = int(index.max())
         if top >= num_segments:
             raise ValueError(f"index must be < num_segments ({num_segments}), found {top}")
-    if use_compiled("scatter_max", src.device):
-        # The kernels take int32 and int64 indices as they are.
-        return torch.ops.pillar_ext.scatter_max(src, index, num_segments)
-    return scatter_max_reference(src, index.long(), num_segments)
 
 
 # Fake kernels (shapes for torch.compile and meta tensors) and autograd of the compiled ops.
@@ -76,3 +107,11 @@ if _loader.LOADED:
     torch.library.register_autograd(
         "pillar_ext::scatter_max", _scatter_max_backward, setup_context=_scatter_max_setup_context
     )
+
+
+# A library built before the values-only op existed runs its reference instead.
+if _loader.LOADED and hasattr(torch.ops.pillar_ext, "scatter_max_values"):
+
+    @torch.library.register_fake("pillar_ext::scatter_max_values")
+    def _scatter_max_values_fake(src, index, num_segments):
+        return src.new_empty((num_segments, src.shape[1]))

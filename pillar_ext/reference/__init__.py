@@ -11,7 +11,7 @@ from .box_iou import box_iou_reference
 from .nms_rotated import nms_rotated_reference
 from .pillar_statistics import pillar_statistics_reference
 from .points_in_boxes import points_in_boxes_reference
-from .scatter_max import scatter_max_reference
+from .scatter_max import scatter_max_reference, scatter_max_values_reference
 
 __all__ = [
     "bilinear_gather_reference",
@@ -20,4 +20,5 @@ __all__ = [
     "pillar_statistics_reference",
     "points_in_boxes_reference",
     "scatter_max_reference",
+    "scatter_max_values_reference",
 ]

@@ -46,3 +46,10 @@ def scatter_max_reference(
     out = src[argmax.clamp(min=0), cols]
     out = torch.where(filled, out, torch.zeros_like(out))
     return out, argmax
+
+
+def scatter_max_values_reference(src: torch.Tensor, index: torch.Tensor, num_segments: int) -> torch.Tensor:
+    """``out [num_segments, C]`` of :func:`scatter_max_reference` (values only, no gradient
+    needed: the ``scatter_max_values`` op's reference)."""
+    with torch.no_grad():
+        return scatter_max_reference(src, index, num_segments)[0]

@@ -15,7 +15,7 @@ import torch
 
 import pillar_ext
 from pillar_ext import _loader
-from pillar_ext.reference import scatter_max_reference
+from pillar_ext.reference import scatter_max_reference, scatter_max_values_reference
 
 scatter_max_module = importlib.import_module("pillar_ext.ops.scatter_max")
 
@@ -331,3 +331,136 @@ def test_cuda_matches_cpu_at_scale(dtype):
 def test_cuda_device_mismatch_is_reported():
     with pytest.raises(ValueError, match="src on cuda"):
         pillar_ext.scatter_max(torch.ones(3, 2, device="cuda"), torch.zeros(3, dtype=torch.long), 2)
+
+
+# scatter_max_values: the maximum alone (inference). Its values are scatter_max's.
+
+
+def assert_same_values(actual: torch.Tensor, expected: torch.Tensor) -> None:
+    assert actual.dtype == expected.dtype and actual.shape == expected.shape
+    torch.testing.assert_close(actual.cpu(), expected.cpu(), rtol=0, atol=0, equal_nan=True)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_values_only_equals_the_definition_and_scatter_max(case, dtype, device):
+    src, index, segments = case.build(dtype)
+    want, _ = loop_scatter_max(src, index, segments)
+    assert_same_values(scatter_max_values_reference(src, index.long(), segments), want)
+    values = pillar_ext.scatter_max_values(src.to(device), index.to(device), segments)
+    assert values.device.type == device
+    assert_same_values(values, want)
+    # Bit for bit what scatter_max gives on the same device (a NaN's payload aside), signed
+    # zeros included.
+    with_argmax, _ = pillar_ext.scatter_max(src.to(device), index.to(device), segments)
+    assert_same_values(values, with_argmax)
+    assert torch.equal(values.cpu().isnan(), with_argmax.cpu().isnan())
+    finite = ~with_argmax.isnan()
+    assert torch.equal(values[finite].signbit(), with_argmax[finite].signbit())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64], ids=str)
+@pytest.mark.parametrize("index_dtype", [torch.int64, torch.int32], ids=str)
+def test_values_only_opcheck(dtype, index_dtype, device):
+    src = exact_values(30, 5, dtype).to(device)
+    index = torch.randint(-1, 7, (30,), dtype=index_dtype, device=device)
+    torch.library.opcheck(torch.ops.pillar_ext.scatter_max_values.default, (src, index, 7))
+
+
+def test_values_only_refuses_a_gradient_and_runs_without_one():
+    src = exact_values(20, 3, torch.float32).requires_grad_()
+    index = torch.randint(-1, 5, (20,))
+    with pytest.raises(ValueError, match="scatter_max_values has no gradient"):
+        pillar_ext.scatter_max_values(src, index, 5)
+    with torch.no_grad():
+        values = pillar_ext.scatter_max_values(src, index, 5)
+    assert_same_values(values, loop_scatter_max(src.detach(), index, 5)[0])
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: pillar_ext.scatter_max_values(torch.ones(4), torch.zeros(4, dtype=torch.long), 2), "src"),
+        (lambda: pillar_ext.scatter_max_values(torch.ones(4, 2), torch.zeros(4), 2), "index"),
+        (lambda: pillar_ext.scatter_max_values(torch.ones(4, 2), torch.zeros(3, dtype=torch.long), 2), "index"),
+        (lambda: pillar_ext.scatter_max_values(torch.ones(4, 2), torch.zeros(4, dtype=torch.long), -1), "num_segments"),
+        (
+            lambda: pillar_ext.scatter_max_values(torch.ones(4, 2), torch.tensor([0, 1, 2, 1]), 2),
+            "index must be < num_segments",
+        ),
+    ],
+)
+def test_values_only_bad_arguments_raise_value_error_naming_the_argument(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+@needs_compiled
+def test_values_only_cpu_kernel_checks_its_arguments():
+    with pytest.raises(RuntimeError, match="scatter_max_values: src must be 2-D"):
+        torch.ops.pillar_ext.scatter_max_values(torch.ones(3), torch.tensor([0, 1, 1]), 3)
+    with pytest.raises(RuntimeError, match="scatter_max_values: index must be int64 or int32"):
+        torch.ops.pillar_ext.scatter_max_values(torch.ones(3, 2), torch.tensor([0.0, 1.0, 1.0]), 3)
+
+
+@pytest.mark.parametrize("implementation", ["compiled", "reference"])
+def test_values_only_skips_unchecked_out_of_range_rows(implementation, monkeypatch):
+    if implementation == "compiled" and not pillar_ext.has_compiled_ops():
+        pytest.skip("compiled library not loaded")
+    if implementation == "reference":
+        monkeypatch.setattr(scatter_max_module, "use_compiled", lambda *a: False)
+    src = exact_values(30, 4, torch.float32)
+    index = torch.randint(-1, 8, (30,))
+    index[[3, 11, 12]] = torch.tensor([8, 9, 1000])
+    kept = torch.where(index < 8, index, torch.full_like(index, -1))
+    values = pillar_ext.scatter_max_values(src, index, 8, check_index=False)
+    assert_same_values(values, loop_scatter_max(src, kept, 8)[0])
+
+
+@pytest.mark.slow
+@needs_compiled
+def test_values_only_torch_compile_fullgraph():
+    src = exact_values(64, 8, torch.float32)
+    index = torch.randint(-1, 10, (64,))
+
+    @torch.compile(fullgraph=True)
+    def pool(s, i):
+        return pillar_ext.scatter_max_values(s, i, 10, check_index=False) * 2
+
+    assert_same_values(pool(src, index), loop_scatter_max(src, index, 10)[0] * 2)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_values_only_cuda_matches_cpu_at_scale(dtype):
+    # Many rows per segment racing on the same entries (the compare-and-swap loop), heavy
+    # ties, signed zeros, infinities and some NaN.
+    n, c, segments = 300_000, 37, 5_000
+    src = exact_values(n, c, dtype, levels=3)
+    src[torch.rand(n, c) < 1e-4] = float("nan")
+    src[torch.rand(n, c) < 1e-4] = float("-inf")
+    src[torch.rand(n, c) < 1e-3] = -0.0
+    index = torch.randint(-1, segments, (n,))
+    index[:50_000] = 7  # one crowded segment
+    cpu = pillar_ext.scatter_max(src, index, segments)[0]
+    cuda = pillar_ext.scatter_max_values(src.cuda(), index.cuda(), segments)
+    assert_same_values(cuda, cpu)
+    with_argmax = pillar_ext.scatter_max(src.cuda(), index.cuda(), segments)[0]
+    assert_same_values(cuda, with_argmax)
+    finite = ~with_argmax.isnan()
+    assert torch.equal(cuda[finite].signbit(), with_argmax[finite].signbit())  # -0 stored as +0
+
+
+@pytest.mark.cuda
+def test_values_only_cuda_graph_capture():
+    src = exact_values(5_000, 16, torch.bfloat16).cuda()
+    index = torch.randint(-1, 300, (5_000,)).cuda()
+    torch.cuda.synchronize()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        captured = pillar_ext.scatter_max_values(src, index, 300, check_index=False)
+    src.copy_(exact_values(5_000, 16, torch.bfloat16).cuda())
+    graph.replay()
+    assert_same_values(captured, pillar_ext.scatter_max(src.cpu(), index.cpu(), 300)[0])
