@@ -47,6 +47,7 @@ from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
 from pillar_od.inference import StaticFrames
 from pillar_od.model import PillarOD
+from pillar_od.model.pointnet import VALUES_ONLY_DEVICES
 from pillar_od.profiling import StageTimer, median_ms, profile_to_file, sync
 from pillar_od.task import build_task
 
@@ -273,8 +274,29 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--profile", help="append torch.profiler tables of 3 frames of every path and dtype to this file"
     )
+    parser.add_argument(
+        "--scatter-values-only",
+        choices=["default", "on", "off"],
+        default="default",
+        help="inference scatters without argmax (pillar_ext.scatter_max_values) on this device: "
+        "'default' keeps the model's choice (pillar_od.model.pointnet.VALUES_ONLY_DEVICES)",
+    )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    model_choice = set(VALUES_ONLY_DEVICES)
+    if args.scatter_values_only == "on":
+        VALUES_ONLY_DEVICES.add(device.type)
+    elif args.scatter_values_only == "off":
+        VALUES_ONLY_DEVICES.discard(device.type)
+    try:
+        return _run(args, device)
+    finally:  # main() is also called in-process (tests): leave the model's choice as it was
+        VALUES_ONLY_DEVICES.clear()
+        VALUES_ONLY_DEVICES.update(model_choice)
+
+
+def _run(args: argparse.Namespace, device: torch.device) -> int:
+    """Times every preset of ``args`` on ``device`` and reports (see the module docstring)."""
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.compile is None:
@@ -284,6 +306,7 @@ def main(argv=None) -> int:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     header = (
         f"# bench_model {date.today()} on {name}, torch {torch.__version__}, ops: {pillar_ext.compiled_ops_status()}"
+        f", values-only scatter on: {sorted(VALUES_ONLY_DEVICES) or 'none'}"
     )
     results = [bench_preset(p, args, device) for p in args.preset]
     print_report(results, header)

@@ -12,6 +12,7 @@
 # TRAIN_ARGS), headings (tools/compare_headings.py; see HEADING_ARGS), ablate (tools/ablate.py;
 # see ABLATE_ARGS: the table and its options; ABLATE_TIMEOUT), ablate_bg (the same, started
 # before the CUDA tests and run beside them).
+# BENCH_MODEL_B_ARGS: bench_model a second time with these arguments added (an A/B).
 # TESTS_PATHS narrows the CUDA tests (default: tests). Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
 # PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 copies the built one to $OUT.
@@ -86,6 +87,13 @@ if want bench_model && [ -f tools/bench_model.py ]; then
   step "model benchmarks"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  if [ -n "${BENCH_MODEL_B_ARGS:-}" ]; then
+    # A second run in the same call with these arguments added (an A/B of one switch, e.g.
+    # BENCH_MODEL_B_ARGS="--scatter-values-only on"), to bench_model_b.{json,txt}.
+    step "model benchmarks, variant B: $BENCH_MODEL_B_ARGS"
+    timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} $BENCH_MODEL_B_ARGS --json "$OUT/bench_model_b.json" 2>&1 | tee "$OUT/bench_model_b.txt"
+    [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  fi
 fi
 if want bench_train; then
   # The real training step; with a baseline tree carried in .baseline/ (its pillar_od/, e.g.

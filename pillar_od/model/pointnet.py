@@ -18,6 +18,12 @@ from .views import Grid
 
 __all__ = ["CanvasMax", "PointMLP", "gather_from_canvas", "scatter_to_canvas"]
 
+# Devices on which a scatter that needs no gradient keeps no argmax
+# (pillar_ext.scatter_max_values: the same canvas, less memory traffic). CUDA joins once
+# that op's CUDA tests (tests/ops/test_scatter_max.py -m cuda) have passed on a GPU; until
+# then CUDA keeps scatter_max. tools/bench_model.py --scatter-values-only sets it.
+VALUES_ONLY_DEVICES: set[str] = {"cpu"}
+
 
 def scatter_to_canvas(
     features: torch.Tensor, pillar: torch.Tensor, batch_size: int, grid: Grid, channels_last: bool = True
@@ -32,7 +38,11 @@ def scatter_to_canvas(
         ``channels_last`` is False (then contiguous).
     """
     h, w = grid.shape
-    pooled, _ = pillar_ext.scatter_max(features, pillar, batch_size * h * w, check_index=False)
+    segments = batch_size * h * w
+    if features.device.type in VALUES_ONLY_DEVICES and not (features.requires_grad and torch.is_grad_enabled()):
+        pooled = pillar_ext.scatter_max_values(features, pillar, segments, check_index=False)
+    else:
+        pooled, _ = pillar_ext.scatter_max(features, pillar, segments, check_index=False)
     canvas = pooled.view(batch_size, h, w, features.shape[1]).permute(0, 3, 1, 2)
     return canvas if channels_last else canvas.contiguous()
 

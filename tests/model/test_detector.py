@@ -287,3 +287,44 @@ def test_the_model_fusing_before_the_gather_gives_the_same_maps(views, training)
                 outputs.append(model(batch.points, batch.point_batch, batch.batch_size, **kwargs))
         for name in ("cls_logits", "box_regression"):
             torch.testing.assert_close(getattr(outputs[1], name), getattr(outputs[0], name), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("views", [["bev", "cyv"], ["bev", "xz"], []])
+def test_inference_scatters_without_argmax_and_gives_the_same_maps(views, monkeypatch):
+    """Under no_grad on the CPU every canvas scatter is pillar_ext.scatter_max_values (no
+    argmax kept), and the head maps are bit for bit those of scatter_max; with a gradient
+    the scatters keep their argmax."""
+    from pillar_od.model import pointnet
+
+    torch.manual_seed(0)
+    model = PillarOD(tiny_config(None, [f"model.views={views}"]).model).eval()
+    batch = batch_of_two()
+    calls = {"values": 0, "argmax": 0}
+    values_op, argmax_op = pointnet.pillar_ext.scatter_max_values, pointnet.pillar_ext.scatter_max
+
+    def count(kind, op):
+        def wrapped(*args, **kwargs):
+            calls[kind] += 1
+            return op(*args, **kwargs)
+
+        return wrapped
+
+    monkeypatch.setattr(pointnet.pillar_ext, "scatter_max_values", count("values", values_op))
+    monkeypatch.setattr(pointnet.pillar_ext, "scatter_max", count("argmax", argmax_op))
+
+    def forward():
+        return model(batch.points, batch.point_batch, batch.batch_size)
+
+    with torch.no_grad():
+        fast = forward()
+    scatters = len(views) + 1  # each view's canvas and the BEV canvas of the fused features
+    assert calls == {"values": scatters, "argmax": 0}
+    monkeypatch.setattr(pointnet, "VALUES_ONLY_DEVICES", set())
+    with torch.no_grad():
+        kept = forward()
+    assert calls == {"values": scatters, "argmax": scatters}
+    for name in ("cls_logits", "box_regression"):
+        assert torch.equal(getattr(fast, name), getattr(kept, name)), name
+    monkeypatch.setattr(pointnet, "VALUES_ONLY_DEVICES", {"cpu"})
+    forward()  # grad mode on: the scatters keep their argmax for the backward
+    assert calls["values"] == scatters and calls["argmax"] == 2 * scatters
