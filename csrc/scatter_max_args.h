@@ -23,8 +23,8 @@ inline void check_scatter_max_args(const at::Tensor& src, const at::Tensor& inde
               ": src must be float16, bfloat16, float32 or float64, got ", src.scalar_type());
   TORCH_CHECK(num_segments >= 0, op, ": num_segments must be >= 0, got ", num_segments);
   check_scatter_index(index, src.size(0), op);
-  TORCH_CHECK(src.device() == index.device(), op, ": src and index must be on one device, ",
-              "got ", src.device(), " and ", index.device());
+  TORCH_CHECK(src.device() == index.device(), op, ": src and index must be on one device, got ",
+              src.device(), " and ", index.device());
 }
 
 inline void check_scatter_max_backward_args(const at::Tensor& grad_out, const at::Tensor& argmax,

@@ -114,9 +114,8 @@ void scatter_max_into(const at::Tensor& src, const at::Tensor& index, int64_t nu
         scalar_t* out_p = out.data_ptr<scalar_t>();
         at::parallel_for(0, num_segments, grain_rows(channels), [&](int64_t s0, int64_t s1) {
           for (int64_t s = s0; s < s1; ++s) {
-            segment_max<kArgmax>(src_p, channels, order.data() + start[s],
-                                 start[s + 1] - start[s], out_p + s * channels,
-                                 kArgmax ? argmax + s * channels : nullptr);
+            segment_max<kArgmax>(src_p, channels, order.data() + start[s], start[s + 1] - start[s],
+                                 out_p + s * channels, kArgmax ? argmax + s * channels : nullptr);
           }
         });
       });
