@@ -284,6 +284,20 @@ dim3 flat_blocks(int64_t count, int threads) {
       std::max<int64_t>(1, std::min<int64_t>((count + threads - 1) / threads, int64_t(1) << 20))));
 }
 
+// occupied [segments] uint8: 1 for every segment with a valid row (both one-pass forwards'
+// step 1).
+template <typename index_t>
+at::Tensor occupied_segments(const index_t* index, int64_t rows, int64_t segments,
+                             const at::TensorOptions& options, cudaStream_t stream) {
+  at::Tensor occupied = at::zeros({segments}, options.dtype(at::kByte));
+  if (rows > 0) {
+    mark_occupied_kernel<index_t><<<flat_blocks(rows, 256), 256, 0, stream>>>(
+        index, rows, segments, occupied.data_ptr<uint8_t>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  return occupied;
+}
+
 std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const at::Tensor& index,
                                                     int64_t num_segments) {
   check_scatter_max_args(src, index, num_segments, "scatter_max");
@@ -326,13 +340,8 @@ std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       return;
     }
-    at::Tensor occupied = at::zeros({num_segments}, src.options().dtype(at::kByte));
-    uint8_t* occ_p = occupied.data_ptr<uint8_t>();
-    if (rows > 0) {
-      mark_occupied_kernel<index_t>
-          <<<flat_blocks(rows, 256), 256, 0, stream>>>(idx_p, rows, num_segments, occ_p);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    }
+    const at::Tensor occupied = occupied_segments(idx_p, rows, num_segments, src.options(), stream);
+    const uint8_t* occ_p = occupied.data_ptr<uint8_t>();
     // float64 took the two-pass path above.
     AT_DISPATCH_SWITCH(
         src.scalar_type(), "scatter_max_cuda", ONE_PASS_TYPES([&] {
@@ -366,15 +375,10 @@ at::Tensor scatter_max_values_cuda(const at::Tensor& src, const at::Tensor& inde
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   const RowLaunch by_row = row_launch(rows, channels);
   const RowLaunch by_segment = row_launch(num_segments, channels);
-  at::Tensor occupied = at::zeros({num_segments}, src.options().dtype(at::kByte));
-  uint8_t* occ_p = occupied.data_ptr<uint8_t>();
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_values_cuda_index", [&] {
     const index_t* idx_p = idx.data_ptr<index_t>();
-    if (rows > 0) {
-      mark_occupied_kernel<index_t>
-          <<<flat_blocks(rows, 256), 256, 0, stream>>>(idx_p, rows, num_segments, occ_p);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    }
+    const at::Tensor occupied = occupied_segments(idx_p, rows, num_segments, src.options(), stream);
+    const uint8_t* occ_p = occupied.data_ptr<uint8_t>();
     AT_DISPATCH_FLOATING_TYPES_AND2(
         at::kHalf, at::kBFloat16, src.scalar_type(), "scatter_max_values_cuda", [&] {
           scalar_t* out_p = out.data_ptr<scalar_t>();
