@@ -133,6 +133,7 @@ def load_table(name: str | Path) -> Table:
 # added. A field whose default changes what is trained must not be listed.
 KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
     ("loss", "center_region"): 1.0,
+    ("train", "compile_mode"): "default",
 }
 
 

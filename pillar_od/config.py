@@ -610,6 +610,11 @@ class TrainConfig:
     # torch.compile of the dense networks (view CNNs, backbone, heads; PillarOD.compile_dense):
     # the first steps compile (a minute or more), later ones run fused kernels.
     compile: bool = False
+    # torch.compile's mode for train.compile: "reduce-overhead" also replays the dense
+    # networks' kernels as CUDA graphs (their canvases have fixed shapes), which removes
+    # their launches from the host's share of the step; "max-autotune-no-cudagraphs" tunes
+    # Inductor's kernels first (minutes more compilation). See docs/benchmarks.md.
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune-no-cudagraphs"] = "default"
     # cuDNN times its convolution algorithms for each shape it meets and keeps the fastest
     # (CUDA only): the canvases have fixed shapes, so the search runs once in the first steps.
     # Off by default until measured (docs/benchmarks.md): the choice may differ between
@@ -661,6 +666,8 @@ class TrainConfig:
             raise ValueError(f"calibration_steps must be positive, got {self.calibration_steps}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise ValueError(f"max_minutes must be positive when set, got {self.max_minutes}")
+        if self.compile_mode != "default" and not self.compile:
+            raise ValueError(f"compile_mode {self.compile_mode!r} applies to train.compile=true, which is off")
 
 
 @dataclass(frozen=True)

@@ -231,7 +231,7 @@ class TrainingState:
     """Everything a step changes and a checkpoint holds. ``trained`` is ``model`` itself or
     its DistributedDataParallel wrapper; ``schedule.total_steps`` is the fitted length."""
 
-    model: torch.nn.Module
+    model: PillarOD
     trained: torch.nn.Module
     ema: ModelEMA
     optimizer: torch.optim.Optimizer
@@ -264,7 +264,8 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
     model = model.to(device, memory_format=torch.channels_last if tc.channels_last else torch.contiguous_format)  # type: ignore[call-overload]
     ema = ModelEMA(model, tc.ema_decay)
     if tc.compile:
-        model.compile_dense()  # after the EMA's copy: evaluation runs the average eagerly
+        # After the EMA's copy: evaluation runs the average eagerly.
+        model.compile_dense(**({} if tc.compile_mode == "default" else {"mode": tc.compile_mode}))
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = tc.cudnn_benchmark
     lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)
@@ -340,19 +341,23 @@ def checkpoint_content(cfg: Config, state: TrainingState, steps_per_epoch: int) 
 # ---- one step ----
 
 
-def compute_loss(task: DetectionTask, output, batch):
+def compute_loss(task: DetectionTask, output, batch, targets=None):
     """The detection loss of a batch (``LossTerms``: total, cls, reg, num_positives): the
-    head's task assigns the targets and computes the loss (:mod:`pillar_od.task`)."""
-    return task.loss(output, batch)
+    head's task assigns the targets (unless given: ``targets``, from
+    :meth:`~pillar_od.task.base.DetectionTask.targets_before_forward`) and computes the loss
+    (:mod:`pillar_od.task`)."""
+    return task.loss(output, batch, targets)
 
 
 def train_step(state: TrainingState, batch, cfg: Config, device: torch.device, amp_dtype: torch.dtype | None):
     """One optimisation step on ``batch`` (forward, loss, backward, clipping, Adam, the
     schedule, the EMA); returns the loss terms and the gradient norm before clipping."""
     batch = batch.to(device, non_blocking=True)
+    # Before the forward where they can be: see DetectionTask.targets_before_forward.
+    targets = state.task.targets_before_forward(batch, state.model.output_grid)
     with autocast(device, amp_dtype):
         output = state.trained(batch.points, batch.point_batch, batch.batch_size)
-    loss = compute_loss(state.task, output, batch)
+    loss = compute_loss(state.task, output, batch, targets)
     state.loss_watch.record(loss.total, state.step)
     state.optimizer.zero_grad(set_to_none=True)
     state.scaler.scale(loss.total).backward()

@@ -131,6 +131,8 @@ def test_synthetic_preset_key_starts_from_that_dataset_preset():
         ("model.classes.0.size=[4, -1, 1]", "model.classes.0: size[1] must be a positive number"),
         ("model.classes.3.nms_iou=0.5", "index 3 out of range"),
         ("train.ema_decay=1.0", "train: ema_decay must lie in [0, 1)"),
+        ("train.compile_mode=fast", "train.compile_mode: must be one of"),
+        ("train.compile_mode=reduce-overhead", "train: compile_mode 'reduce-overhead' applies to train.compile=true"),
         ("loss.focal_alpha=2", "loss: focal_alpha must lie in [0, 1]"),
         ("decode.max_boxes=null", "decode.max_boxes: must not be null"),
         ("data.synthetic.train_frames=-3", "data.synthetic"),

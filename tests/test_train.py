@@ -211,8 +211,8 @@ def test_ctrl_c_within_a_step_ends_that_step_with_a_checkpoint_and_resumes_exact
 ):
     real_loss, calls = training.compute_loss, itertools.count(1)
 
-    def loss_then_ctrl_c(task, output, batch):
-        loss = real_loss(task, output, batch)
+    def loss_then_ctrl_c(task, output, batch, targets=None):
+        loss = real_loss(task, output, batch, targets)
         if next(calls) == 13:  # step 13, between the forward and the backward pass
             os.kill(os.getpid(), signal.SIGINT)
         return loss
@@ -310,8 +310,8 @@ def test_a_diverged_loss_stops_the_run_and_no_checkpoint_holds_it(tmp_path, monk
 
     calls = itertools.count()
 
-    def diverging(task, output, batch):
-        loss = real_loss(task, output, batch)
+    def diverging(task, output, batch, targets=None):
+        loss = real_loss(task, output, batch, targets)
         return loss if next(calls) != 2 else type(loss)(**{**vars(loss), "total": loss.total * float("nan")})
 
     def watch_init(self, device):

@@ -281,6 +281,11 @@ class AnchorTask(DetectionTask):
         anchors = self.anchors(output.grid, output.cls_logits.device)
         return assign_anchor_targets(batch, anchors, self.class_table, self.coder, self.config.loss.min_box_points)
 
+    def targets_before_forward(self, batch: Batch, grid: Grid) -> AnchorTargets:
+        """As :meth:`targets`: the anchors depend on the grid alone."""
+        anchors = self.anchors(grid, batch.boxes.device)
+        return assign_anchor_targets(batch, anchors, self.class_table, self.coder, self.config.loss.min_box_points)
+
     def _flat(self, output: AnchorOutput) -> tuple[torch.Tensor, torch.Tensor]:
         """``(logits [B, N_a], residuals [B, N_a, R])`` in anchor order, float32."""
         b = output.cls_logits.shape[0]

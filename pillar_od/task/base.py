@@ -141,8 +141,19 @@ class DetectionTask(ABC):
         self.code_weights = None if weights is None else DeviceCopies(weights)
 
     @abstractmethod
-    def loss(self, output: Any, batch: Batch) -> LossTerms:  # output: the head's own type
-        """The loss of ``output`` (the head's) against the ground truth of ``batch``."""
+    def loss(self, output: Any, batch: Batch, targets: Any = None) -> LossTerms:  # the head's own types
+        """The loss of ``output`` (the head's) against the ground truth of ``batch``, with
+        ``targets`` assigned already (:meth:`targets_before_forward`) or, when None, here."""
+
+    def targets_before_forward(self, batch: Batch, grid: Grid) -> Targets | None:
+        """The targets of ``batch`` on the model's output ``grid`` when they do not depend on
+        the forward (then :meth:`loss` takes them as its ``targets``); None when they do.
+
+        The training step assigns them before the forward: their host synchronisation (the
+        count of positives) then waits for the previous step's last kernels only. After the
+        forward it would wait for the whole forward and leave the GPU idle while the loss
+        and the backward are queued."""
+        return None
 
     @abstractmethod
     def predict(self, output: Any) -> list[Detections]:

@@ -417,6 +417,16 @@ class PillarTask(DetectionTask):
             batch, output.grid, self.class_table, self.coder, loss.min_box_points, output.z_top, loss.center_region
         )
 
+    def targets_before_forward(self, batch: Batch, grid: Grid) -> CellTargets | None:
+        """As :meth:`targets`, when the head's z reference is its class prior: with
+        ``points_top`` the targets need the forward's highest returns."""
+        loss = self.config.loss
+        if self.config.model.head.z_reference != "prior":
+            return None
+        return assign_cell_targets(
+            batch, grid, self.class_table, self.coder, loss.min_box_points, None, loss.center_region
+        )
+
     def loss(self, output: PillarOutput, batch: Batch, targets: CellTargets | None = None) -> LossTerms:
         """The loss of a batch, in float32 whatever the autocast dtype of ``output``."""
         if targets is None:

@@ -101,3 +101,28 @@ def test_the_point_head_output_splits_by_frame():
             batch.points[batch.point_batch == 0], torch.zeros(int((batch.point_batch == 0).sum()), dtype=torch.int64), 1
         )
     torch.testing.assert_close(out.cls_logits[out.point_batch == 0], alone.cls_logits, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "head, z_reference, early",
+    [("pillar", "prior", True), ("pillar", "points_top", False), ("anchor", "prior", True), ("point", "prior", False)],
+)
+def test_targets_before_the_forward_are_the_targets_after_it(head, z_reference, early):
+    """The training step assigns a head's targets before the forward where they do not need
+    its output (``DetectionTask.targets_before_forward``); they must be the targets the loss
+    assigns from the output, and the loss with them the same."""
+    torch.manual_seed(0)
+    cfg = tiny_config(None, [f"model.head.type={head}", f"model.head.z_reference={z_reference}", *TWO_CLASSES])
+    batch = collate([make_frame(0, num_pedestrians=2), make_frame(1, num_pedestrians=2)])
+    model, task = PillarOD(cfg.model), build_task(cfg)
+    before = task.targets_before_forward(batch, model.output_grid)
+    assert (before is not None) == early
+    output = model(batch.points, batch.point_batch, batch.batch_size)
+    if before is None:
+        return
+    after = task.targets(output, batch)
+    assert before.positive_index.numel() > 0
+    for name, value in vars(after).items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(getattr(before, name), value), name
+    assert torch.equal(task.loss(output, batch, before).total, task.loss(output, batch).total)
