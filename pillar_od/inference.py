@@ -40,7 +40,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -96,7 +96,8 @@ class StaticFrames:
     of ``capacity`` rows, the masked forward and the padded decoding, optionally captured as
     a CUDA graph (see the module docstring).
 
-    ``StaticFrames(model, task, capacity, width, batch_size, device, cuda_graph, compile_frame)(clouds)``
+    ``StaticFrames(model, task, capacity, width, batch_size, device, cuda_graph, compile_frame,
+    compile_options)(clouds)``
     takes ``batch_size`` prepared clouds ``[N_i, width]`` on any device (``sum N_i <=
     capacity``) and returns their :class:`~pillar_od.task.decode.PaddedDetections`, which
     the next call overwrites when a graph runs (copy or unpad them first)."""
@@ -111,6 +112,7 @@ class StaticFrames:
         device: torch.device,
         cuda_graph: bool = False,
         compile_frame: bool = False,
+        compile_options: dict[str, Any] | None = None,
     ):
         self.model, self.task, self.capacity, self.batch_size = model, task, capacity, batch_size
         self.points = torch.zeros((capacity, width), device=device)
@@ -119,7 +121,11 @@ class StaticFrames:
         self.rows = torch.arange(capacity, device=device)
         self.cuda_graph = cuda_graph
         # One graph for the whole frame (static shapes: no recompilation across frames).
-        self._run = torch.compile(self._frame, fullgraph=True, dynamic=False) if compile_frame else self._frame
+        self._run = (
+            torch.compile(self._frame, fullgraph=True, dynamic=False, options=compile_options)
+            if compile_frame
+            else self._frame
+        )
         self.graph: torch.cuda.CUDAGraph | None = None
         self.output: PaddedDetections | None = None
 
@@ -181,6 +187,40 @@ def capture_cuda_graph(run: Callable[[], T], device: torch.device, warmups: int 
     return graph, output
 
 
+def unmasked_concat_options() -> dict[str, Any]:
+    """Inductor options (``compile_options``) that lower each concatenation as one copy per
+    input (``ir.ConcatKernel``: each producer writes its slice of the output) instead of one
+    masked kernel over the whole output: the limits on the inputs of such a kernel, at 0
+    (those this torch has; older versions have only ``max_pointwise_cat_inputs``).
+
+    On CUDA Inductor's default fuses a concatenation of pointwise results (the view CNNs'
+    three batch-normed upsampling branches) into a kernel that, at every output element,
+    computes every branch's batch norm behind a mask and keeps one: in the compiled bf16
+    frame two such kernels took 0.44 ms each (H200, 2026-12-24, docs/benchmarks.md). The CPU
+    always takes the copies. Not the default until measured against it."""
+    from torch._inductor import config as inductor_config
+
+    names = ("max_pointwise_cat_inputs", "max_complex_pointwise_cat_inputs")
+    return {name: 0 for name in names if hasattr(inductor_config, name)}
+
+
+def check_compile_options(options: dict[str, Any] | None, compile_frame: bool) -> dict[str, Any] | None:
+    """``options`` itself when valid for a compiled frame (Inductor config names, as
+    ``torch.compile``'s ``options``); raises ValueError otherwise."""
+    if options is None:
+        return None
+    if not compile_frame:
+        raise ValueError("compile_options apply to the compiled frame: pass compile_frame=True with them")
+    if not isinstance(options, dict):
+        raise ValueError(f"compile_options must be a dict of Inductor options, got {type(options).__name__}")
+    from torch._inductor import config as inductor_config
+
+    unknown = sorted(str(k) for k in options if not isinstance(k, str) or not hasattr(inductor_config, k))
+    if unknown:
+        raise ValueError(f"compile_options: not Inductor options of this torch ({torch.__version__}): {unknown}")
+    return dict(options)
+
+
 def check_capacity(capacity: int | None, cuda_graph: bool, compile_frame: bool, device: torch.device) -> int | None:
     """``capacity`` itself when valid for :class:`Detector` with these options; raises
     ValueError otherwise."""
@@ -207,6 +247,7 @@ class Detector:
         capacity: int | None = None,
         cuda_graph: bool = False,
         compile_frame: bool = False,
+        compile_options: dict[str, Any] | None = None,
     ):
         """``point_chunk``: clouds with more kept points than this run the network's
         point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
@@ -216,12 +257,14 @@ class Detector:
         path (module docstring); ``cuda_graph``: replay that path as a CUDA graph (needs a
         capacity and a CUDA device); ``compile_frame``: compile that path with
         ``torch.compile(fullgraph=True)`` (needs a capacity; the first call per batch size
-        compiles, which takes tens of seconds)."""
+        compiles, which takes tens of seconds); ``compile_options``: Inductor options for that
+        compilation (``torch.compile``'s ``options``, e.g. :func:`unmasked_concat_options`)."""
         self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.capacity = check_capacity(capacity, cuda_graph, compile_frame, self.device)
         self.cuda_graph = cuda_graph
         self.compile_frame = compile_frame
+        self.compile_options = check_compile_options(compile_options, compile_frame)
         self.config = config
         self.task = build_task(config)
         self.model = model.to(self.device).eval()
@@ -240,6 +283,7 @@ class Detector:
         capacity: int | None = None,
         cuda_graph: bool = False,
         compile_frame: bool = False,
+        compile_options: dict[str, Any] | None = None,
     ) -> Detector:
         """Loads a training checkpoint (``tools/train.py``); ``device`` defaults to CUDA when
         available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file. The
@@ -251,7 +295,7 @@ class Detector:
         model.load_state_dict(weights)
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        return cls(model, config, device, point_chunk, capacity, cuda_graph, compile_frame)
+        return cls(model, config, device, point_chunk, capacity, cuda_graph, compile_frame, compile_options)
 
     @torch.no_grad()
     def detect_batch(self, clouds: list[torch.Tensor]) -> list[Detections]:
@@ -294,6 +338,7 @@ class Detector:
                 self.device,
                 self.cuda_graph,
                 self.compile_frame,
+                self.compile_options,
             )
         return self._static[key]
 

@@ -26,10 +26,12 @@ def test_bench_model_on_the_cpu(tmp_path, capsys):
         "1",
         "--json",
         str(out),
+        "--unmasked-concat",
     ]
     assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 0
     text = capsys.readouterr().out
     assert "training step (batch 2" in text and "stages (fp32" in text
+    assert "compiled-frame Inductor options: {'max_pointwise_cat_inputs': 0" in text
     (result,) = json.loads(out.read_text())["results"]
     assert result["gflops_per_frame"] > 0 and {r["dtype"] for r in result["inference"]} == {"fp32", "bf16"}
     assert {"decoration", "scatter", "view_cnns", "gather", "backbone", "heads", "decode_nms"} <= set(
@@ -74,3 +76,20 @@ def test_bench_model_profiles_every_path_and_dtype_it_times(tmp_path):
     text = profile.read_text()
     assert "## synthetic_tiny eager fp32 (3 runs)" in text and "## synthetic_tiny static fp32 (3 runs)" in text
     assert "pillar_ext::scatter_max" in text  # our ops show up among the operators
+
+
+def test_inductor_options_are_parsed_and_checked(capsys):
+    assert bench.parse_inductor_options([]) is None
+    assert bench.parse_inductor_options(["max_pointwise_cat_inputs=0", "triton.autotune_pointwise = false"]) == {
+        "max_pointwise_cat_inputs": 0,
+        "triton.autotune_pointwise": False,
+    }
+    assert bench.parse_inductor_options(["max_pointwise_cat_inputs=2"]) == {"max_pointwise_cat_inputs": 2}
+    for bad, message in [("max_pointwise_cat_inputs", "expected KEY=VALUE"), ("no_such_option=1", "no_such_option")]:
+        try:
+            bench.main(["--device", "cpu", "--inductor", bad])
+        except SystemExit as exit:
+            assert exit.code == 2
+        else:
+            raise AssertionError(f"--inductor {bad} was accepted")
+        assert message in capsys.readouterr().err

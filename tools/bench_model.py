@@ -38,6 +38,7 @@ import traceback
 from datetime import date
 
 import torch
+import yaml
 from torch.utils.flop_counter import FlopCounterMode
 
 import pillar_ext
@@ -45,7 +46,7 @@ from pillar_od.config import load_config
 from pillar_od.data.build import build_dataset
 from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
-from pillar_od.inference import StaticFrames
+from pillar_od.inference import StaticFrames, check_compile_options, unmasked_concat_options
 from pillar_od.model import PillarOD
 from pillar_od.model.pointnet import VALUES_ONLY_DEVICES
 from pillar_od.profiling import StageTimer, median_ms, profile_to_file, sync
@@ -103,7 +104,8 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
         # One runner per dtype: a CUDA graph bakes the autocast dtype in.
         capacity = max(points.shape[0] for points, _ in inputs)
         width = 3 + m.point_features
-        runner = StaticFrames(model, task, capacity, width, 1, device, cuda_graph, compile_frame)
+        options = args.inductor if compile_frame else None
+        runner = StaticFrames(model, task, capacity, width, 1, device, cuda_graph, compile_frame, options)
 
         def run(k):
             with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
@@ -237,6 +239,20 @@ def print_report(results: list[dict], header: str) -> None:
         )
 
 
+def parse_inductor_options(items: list[str]) -> dict | None:
+    """``--inductor KEY=VALUE`` items as a dict (values read as YAML scalars: 0, 1.5, true,
+    a string); None when there are none. Raises ValueError for an item without ``=``."""
+    if not items:
+        return None
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"expected KEY=VALUE, got {item!r}")
+        options[key.strip()] = yaml.safe_load(value)
+    return options
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -275,6 +291,18 @@ def main(argv=None) -> int:
         "--profile", help="append torch.profiler tables of 3 frames of every path and dtype to this file"
     )
     parser.add_argument(
+        "--inductor",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an Inductor option for the compiled frame (cgraph), e.g. max_pointwise_cat_inputs=0; repeatable",
+    )
+    parser.add_argument(
+        "--unmasked-concat",
+        action="store_true",
+        help="compile the frame with pillar_od.inference.unmasked_concat_options() (on top of --inductor)",
+    )
+    parser.add_argument(
         "--scatter-values-only",
         choices=["default", "on", "off"],
         default="default",
@@ -282,6 +310,13 @@ def main(argv=None) -> int:
         "'default' keeps the model's choice (pillar_od.model.pointnet.VALUES_ONLY_DEVICES)",
     )
     args = parser.parse_args(argv)
+    try:
+        options = parse_inductor_options(args.inductor)
+        if args.unmasked_concat:
+            options = {**unmasked_concat_options(), **(options or {})}
+        args.inductor = check_compile_options(options, compile_frame=True)
+    except ValueError as exc:
+        parser.error(f"--inductor: {exc}")
     device = torch.device(args.device)
     model_choice = set(VALUES_ONLY_DEVICES)
     if args.scatter_values_only == "on":
@@ -307,6 +342,7 @@ def _run(args: argparse.Namespace, device: torch.device) -> int:
     header = (
         f"# bench_model {date.today()} on {name}, torch {torch.__version__}, ops: {pillar_ext.compiled_ops_status()}"
         f", values-only scatter on: {sorted(VALUES_ONLY_DEVICES) or 'none'}"
+        f", compiled-frame Inductor options: {args.inductor or 'default'}"
     )
     results = [bench_preset(p, args, device) for p in args.preset]
     print_report(results, header)

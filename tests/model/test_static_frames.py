@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from pillar_od.inference import Detector
+from pillar_od.inference import Detector, unmasked_concat_options
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.decode import PaddedDetections, nms_per_class, padded_nms_per_class
 
@@ -249,6 +249,12 @@ def test_detector_over_capacity_runs_the_default_path_with_a_warning():
         ({"cuda_graph": True}, "needs a capacity"),
         ({"capacity": 100, "cuda_graph": True}, "needs a CUDA device"),
         ({"compile_frame": True}, "compile_frame=True needs a capacity"),
+        ({"capacity": 100, "compile_options": unmasked_concat_options()}, "pass compile_frame=True"),
+        (
+            {"capacity": 100, "compile_frame": True, "compile_options": {"max_pointwise_cat_input": 0}},
+            r"not Inductor options of this torch .*\['max_pointwise_cat_input'\]",
+        ),
+        ({"capacity": 100, "compile_frame": True, "compile_options": [("a", 1)]}, "must be a dict"),
     ],
 )
 def test_bad_static_path_arguments_are_clear_errors(kwargs, message):
@@ -257,14 +263,17 @@ def test_bad_static_path_arguments_are_clear_errors(kwargs, message):
         Detector(eval_model(cfg), cfg, "cpu", **kwargs)
 
 
-def test_compiled_static_frame_is_one_graph_with_the_default_detections():
+@pytest.mark.parametrize("options", [None, unmasked_concat_options()], ids=["default", "unmasked_concat"])
+def test_compiled_static_frame_is_one_graph_with_the_default_detections(options):
     """torch.compile(fullgraph=True) of the whole static frame (masked forward, padded
     decoding, our ops through their fake kernels): a graph break would raise. About a
-    minute of compilation on the CPU; the second frame reuses the graph."""
+    minute of compilation on the CPU; the second frame reuses the graph. With
+    ``compile_options`` too (the CPU lowers concatenations as copies either way: this holds
+    the options' path through torch.compile)."""
     cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.box_fusion_iou=0.5"])
     model = distinct_scores(eval_model(cfg))
     default = Detector(model, cfg, "cpu")
-    compiled = Detector(model, cfg, "cpu", capacity=20_000, compile_frame=True)
+    compiled = Detector(model, cfg, "cpu", capacity=20_000, compile_frame=True, compile_options=options)
     for seed in range(2):
         prepared = default.prepare_points(make_frame(seed, num_pedestrians=1).points)
         want = default.detect_batch([prepared])[0]
@@ -337,10 +346,13 @@ def test_cuda_compiled_frame_in_a_graph_replays_the_compiled_frame(fusion):
 
 
 @pytest.mark.cuda
-def test_cuda_compiled_masked_forward_gives_the_eager_maps():
+@pytest.mark.parametrize("options", [None, unmasked_concat_options()], ids=["default", "unmasked_concat"])
+def test_cuda_compiled_masked_forward_gives_the_eager_maps(options):
     """The masked forward compiled as one graph (fullgraph=True, our ops through their fake
     kernels) computes the eager forward's head maps on a padded batch, TF32 off on both sides
-    so that the tolerance measures the fused kernels' rounding alone."""
+    so that the tolerance measures the fused kernels' rounding alone; also with
+    :func:`~pillar_od.inference.unmasked_concat_options`, which changes how CUDA lowers the view
+    CNNs' concatenations."""
     cfg = tiny_config(None, [])
     model = eval_model(cfg).cuda()
     batch = two_frames(cfg)
@@ -351,7 +363,7 @@ def test_cuda_compiled_masked_forward_gives_the_eager_maps():
     try:
         with torch.no_grad():
             want = forward()
-            got = torch.compile(forward, fullgraph=True, dynamic=False)()
+            got = torch.compile(forward, fullgraph=True, dynamic=False, options=options)()
     finally:
         torch.backends.cudnn.allow_tf32 = tf32
     assert_same_output(want, got, tolerance=1e-4)
