@@ -21,8 +21,8 @@ __all__ = ["CanvasMax", "PointMLP", "gather_from_canvas", "scatter_to_canvas"]
 # Devices on which a scatter that needs no gradient keeps no argmax
 # (pillar_ext.scatter_max_values: the same canvas, less memory traffic). Not CUDA: its
 # tests pass there, but in the compiled bf16 frame it saved 0.04 ms of 6.2 (H200,
-# 2026-12-24, docs/benchmarks.md), because its 16-bit compare-and-swap races the
-# neighbouring channel's. tools/bench_model.py --scatter-values-only sets it.
+# 2026-12-24, docs/benchmarks.md): its compare-and-swap loop is slower than scatter_max's
+# atomicMax. tools/bench_model.py --scatter-values-only sets it.
 VALUES_ONLY_DEVICES: set[str] = {"cpu"}
 
 
