@@ -278,8 +278,7 @@ class AnchorTask(DetectionTask):
         return self._anchors[key]
 
     def targets(self, output: AnchorOutput, batch: Batch) -> AnchorTargets:
-        anchors = self.anchors(output.grid, output.cls_logits.device)
-        return assign_anchor_targets(batch, anchors, self.class_table, self.coder, self.config.loss.min_box_points)
+        return self.targets_before_forward(batch, output.grid)
 
     def targets_before_forward(self, batch: Batch, grid: Grid) -> AnchorTargets:
         """As :meth:`targets`: the anchors depend on the grid alone."""

@@ -412,19 +412,17 @@ class PillarTask(DetectionTask):
     """Targets, loss and decoding of :class:`PillarHead`'s output."""
 
     def targets(self, output: PillarOutput, batch: Batch) -> CellTargets:
-        loss = self.config.loss
-        return assign_cell_targets(
-            batch, output.grid, self.class_table, self.coder, loss.min_box_points, output.z_top, loss.center_region
-        )
+        return self._assign(batch, output.grid, output.z_top)
 
     def targets_before_forward(self, batch: Batch, grid: Grid) -> CellTargets | None:
         """As :meth:`targets`, when the head's z reference is its class prior: with
         ``points_top`` the targets need the forward's highest returns."""
+        return self._assign(batch, grid, None) if self.config.model.head.z_reference == "prior" else None
+
+    def _assign(self, batch: Batch, grid: Grid, z_top: torch.Tensor | None) -> CellTargets:
         loss = self.config.loss
-        if self.config.model.head.z_reference != "prior":
-            return None
         return assign_cell_targets(
-            batch, grid, self.class_table, self.coder, loss.min_box_points, None, loss.center_region
+            batch, grid, self.class_table, self.coder, loss.min_box_points, z_top, loss.center_region
         )
 
     def loss(self, output: PillarOutput, batch: Batch, targets: CellTargets | None = None) -> LossTerms:
