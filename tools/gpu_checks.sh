@@ -8,11 +8,12 @@
 #   bash tools/gpu_checks.sh tests bench_ops # only some steps (build always runs first)
 #
 # Steps: tests, bench_ops, bench_decoration, bench_model, bench_train (the training step; see
-# BENCH_TRAIN_ARGS and .baseline/), train (a short synthetic_full run; see
+# BENCH_TRAIN_ARGS and .baseline*/), train (a short synthetic_full run; see
 # TRAIN_ARGS), headings (tools/compare_headings.py; see HEADING_ARGS), ablate (tools/ablate.py;
 # see ABLATE_ARGS: the table and its options; ABLATE_TIMEOUT), ablate_bg (the same, started
 # before the CUDA tests and run beside them).
-# BENCH_MODEL_B_ARGS: bench_model a second time with these arguments added (an A/B).
+# BENCH_MODEL_B_ARGS / BENCH_MODEL_B_TREE: bench_model a second time with these arguments
+# added, or with that carried tree's pillar_od (an A/B).
 # TESTS_PATHS narrows the CUDA tests (default: tests). Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
 # PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 copies the built one to $OUT.
@@ -87,24 +88,33 @@ if want bench_model && [ -f tools/bench_model.py ]; then
   step "model benchmarks"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
-  if [ -n "${BENCH_MODEL_B_ARGS:-}" ]; then
-    # A second run in the same call with these arguments added (an A/B of one switch, e.g.
-    # BENCH_MODEL_B_ARGS="--scatter-values-only on"), to bench_model_b.{json,txt}.
-    step "model benchmarks, variant B: $BENCH_MODEL_B_ARGS"
-    timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} $BENCH_MODEL_B_ARGS --json "$OUT/bench_model_b.json" 2>&1 | tee "$OUT/bench_model_b.txt"
+  if [ -n "${BENCH_MODEL_B_ARGS:-}${BENCH_MODEL_B_TREE:-}" ]; then
+    # A second run in the same call (an A/B), to bench_model_b.{json,txt}: with these
+    # arguments added (BENCH_MODEL_B_ARGS="--scatter-values-only on"), and/or with another
+    # version of pillar_od first on the path (BENCH_MODEL_B_TREE=.baseline-NAME, a carried
+    # tree as for bench_train; the tool itself is this checkout's).
+    b_path=$PYTHONPATH
+    [ -z "${BENCH_MODEL_B_TREE:-}" ] || b_path=$PWD/$BENCH_MODEL_B_TREE:$PYTHONPATH
+    step "model benchmarks, variant B: ${BENCH_MODEL_B_ARGS:-} ${BENCH_MODEL_B_TREE:+(pillar_od of $BENCH_MODEL_B_TREE)}"
+    # shellcheck disable=SC2086
+    PYTHONPATH=$b_path timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} ${BENCH_MODEL_B_ARGS:-} \
+      --json "$OUT/bench_model_b.json" 2>&1 | tee "$OUT/bench_model_b.txt"
     [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
   fi
 fi
 if want bench_train; then
-  # The real training step; with a baseline tree carried in .baseline/ (its pillar_od/, e.g.
-  # `git archive <commit> pillar_od | tar -x -C .baseline`), that version too, in the same job.
+  # The real training step; with baseline trees carried in .baseline/ or .baseline-NAME/ (each
+  # a pillar_od/, e.g. `git archive <commit> pillar_od | tar -x -C .baseline-NAME`), those
+  # versions too, in the same job: bench_train_baseline[-NAME].json, one row each.
   args=${BENCH_TRAIN_ARGS:---preset waymo_vehicle ablation_vehicle}
-  if [ -d .baseline/pillar_od ]; then
-    step "training step benchmark: baseline (.baseline)"
+  for tree in .baseline .baseline-*; do
+    [ -d "$tree/pillar_od" ] || continue
+    name=bench_train_${tree#.}
+    step "training step benchmark: baseline ($tree)"
     # shellcheck disable=SC2086
-    PYTHONPATH=$PWD/.baseline:$PYTHONPATH timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args \
-      --json "$OUT/bench_train_baseline.json" 2>&1 | tee "$OUT/bench_train_baseline.txt"
-  fi
+    PYTHONPATH=$PWD/$tree:$PYTHONPATH timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args \
+      --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.txt"
+  done
   step "training step benchmark"
   # shellcheck disable=SC2086
   # BENCH_TRAIN_VARIANTS: further rows for the checkout only (options the baseline may lack),

@@ -234,10 +234,8 @@ class PillarOD(nn.Module):
                 pillar = projection.pillar_index(point_batch, view.grid)
                 canvas = scatter_to_canvas(embedding, pillar, batch_size, view.grid, cl)
             with timer.section("view_cnns"):
-                features = self.view_nets[view.name](canvas)
+                features = self._view_features(view, canvas, early)
             with timer.section("gather"):
-                if early:
-                    features = self._fusion_canvas(view, features)
                 gathered.append(self._gather(features, projection, point_batch))
 
         with timer.section("point_mlps"):
@@ -314,7 +312,7 @@ class PillarOD(nn.Module):
 
     def _fuses_before_gather(self, like: torch.Tensor) -> bool:
         """Whether the fusion's first (linear) layer acts on each view's CNN output before the
-        gather (:meth:`_fusion_canvas`) rather than on the gathered features, for tensors on
+        gather (:meth:`_view_features`) rather than on the gathered features, for tensors on
         ``like``'s device: :attr:`fuse_before_gather`, or by default on CUDA only.
 
         The gather interpolates linearly, so ``W @ gather(F) == gather(W F)`` up to float
@@ -325,25 +323,24 @@ class PillarOD(nn.Module):
         canvas has several times as many cells as a frame has points."""
         return like.is_cuda if self.fuse_before_gather is None else self.fuse_before_gather
 
-    def _fusion_canvas(self, view: View, features: torch.Tensor) -> torch.Tensor:
-        """``[B, fusion_channels, H, W]``: ``view``'s CNN output ``features [B, C, H, W]``
-        through its columns of the fusion's first linear layer, at every cell.
-
-        A matrix product over the cells (``linear`` of the channels-last layout, a view of
-        it), not a 1 x 1 convolution: cuDNN convolutions use TF32 in float32 by default,
-        matrix products do not, so float32 keeps the precision of the layer it replaces."""
-        first, (start, end) = self._fusion_input_layer, self._fusion_columns[view.name]
-        cells = features.permute(0, 2, 3, 1)  # [B, H, W, C], contiguous for a channels-last canvas
-        return nn.functional.linear(cells, first.weight[:, start:end]).permute(0, 3, 1, 2)
+    def _view_features(self, view: View, canvas: torch.Tensor, early: bool) -> torch.Tensor:
+        """``view``'s CNN on its ``canvas [B, C, H, W]``: its features, or with ``early``
+        (:meth:`_fuses_before_gather`) ``[B, fusion_channels, H, W]``, those features
+        through the view's columns of the fusion's first linear layer at every cell."""
+        net = self.view_nets[view.name]
+        if not early:
+            return net(canvas)
+        start, end = self._fusion_columns[view.name]
+        return net(canvas, self._fusion_input_layer.weight[:, start:end])
 
     def _fuse(
         self, decorated: torch.Tensor, x: torch.Tensor, gathered: list[torch.Tensor], projected: bool
     ) -> torch.Tensor:
         """``[N, fusion_channels]`` the fusion MLP over the gathered view features and the
         point-wise branch (of the decorated points or the PointNet output ``x``).
-        ``projected``: the gathered features are of the views' :meth:`_fusion_canvas`, so
-        they carry the first layer's product already and are summed with the point-wise
-        branch's share instead of concatenated."""
+        ``projected``: the gathered features are of the views' :meth:`_view_features` with
+        ``early``, so they carry the first layer's product already and are summed with the
+        point-wise branch's share instead of concatenated."""
         pointwise = self.pointwise(decorated if self.config.pointwise_input == "decorated" else x)
         if not projected:
             return self.fusion(torch.cat(gathered + [pointwise], dim=1))
@@ -427,9 +424,8 @@ class PillarOD(nn.Module):
         view_features = []
         for view, canvas in zip(self.views, view_canvases):
             with timer.section("view_cnns"):
-                features = self.view_nets[view.name](canvas.canvas())
                 # Through the fusion's first layer once for all chunks (see _fuses_before_gather).
-                view_features.append(self._fusion_canvas(view, features) if early else features)
+                view_features.append(self._view_features(view, canvas.canvas(), early))
         del view_canvases
 
         bev_canvas = CanvasMax(batch_size, self.bev.grid, cl)

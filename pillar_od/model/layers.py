@@ -3,6 +3,9 @@ and the model-wide BatchNorm settings and weight initialisation."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import torch
 from torch import nn
 
 
@@ -67,6 +70,33 @@ class PointMLP(nn.Sequential):
             ]
         super().__init__(*modules)
         self.out_channels = out_channels
+
+
+def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``[B, K, H, W]``: at every cell, ``sum_k weights[k] @ parts[k][b, :, h, w]``, i.e. the
+    linear map ``cat(weights, 1)`` of the channel concatenation of ``parts``, without making
+    that concatenation. ``parts[k]``: ``[B, C_k, H, W]``; ``weights[k]``: ``[K, C_k]``.
+
+    Matrix products over the cells (``mm``, then ``addmm`` accumulating into the same
+    output), not 1 x 1 convolutions: cuDNN convolutions use TF32 in float32 by default,
+    matrix products do not, so float32 keeps the precision of a linear layer. For
+    channels-last parts the cells are a view (no copy), and so is the channels-last output.
+
+    Why not concatenate: the concatenation is written and read once more over the whole
+    canvas, its backward hands each part a channel slice of the gradient (strided in
+    channels-last, which the following ReLU and batch-norm backward passes take at the slow
+    strided rate, or copy), and the compiled graph evaluates every part's producer at each
+    element of a fused concatenation.
+    """
+    if not parts or len(parts) != len(weights):
+        raise ValueError(f"cell_linear: {len(parts)} parts and {len(weights)} weights; expected as many, at least one")
+    b, _, h, w = parts[0].shape
+    out: torch.Tensor | None = None
+    for part, weight in zip(parts, weights):
+        cells = part.permute(0, 2, 3, 1).reshape(b * h * w, part.shape[1])
+        out = cells @ weight.t() if out is None else torch.addmm(out, cells, weight.t())
+    assert out is not None
+    return out.reshape(b, h, w, -1).permute(0, 3, 1, 2)
 
 
 def set_batch_norm(module: nn.Module, momentum: float, eps: float) -> None:

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from ..config import ViewNetConfig
-from .layers import upsample
+from .layers import cell_linear, upsample
 
 
 class BasicBlock(nn.Module):
@@ -73,6 +73,7 @@ class ViewNet(nn.Module):
                 )
             )
         concatenated = len(config.strides) * config.upsample_channels
+        self.branch_channels = config.upsample_channels
         # The release's fusing convolution is linear (bias, no BN or ReLU): the gathered
         # features then go through the fusion MLP's BN and ReLU.
         self.fuse = (
@@ -80,7 +81,15 @@ class ViewNet(nn.Module):
         )
         self.out_channels = config.out_channels
 
-    def forward(self, canvas: torch.Tensor) -> torch.Tensor:
+    def forward(self, canvas: torch.Tensor, cell_weight: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, out_channels, H, W]`` the view's features of ``canvas [B, in, H, W]``; with
+        ``cell_weight [K, out_channels]``, ``[B, K, H, W]``: those features through that
+        linear map at every cell (the fusion's first layer applied before the gather,
+        :meth:`pillar_od.model.detector.PillarOD._fuses_before_gather`).
+
+        Without a fusing convolution the features are the stages' concatenated outputs, and
+        the map is then applied to each stage's output with its columns of the weight and
+        summed (:func:`cell_linear`), so the 3 x 128-channel concatenation is never made."""
         s = self.sections
         if s > 1:
             b, c, h, w = canvas.shape
@@ -91,7 +100,12 @@ class ViewNet(nn.Module):
         for i, (stage, up) in enumerate(zip(self.stages, self.upsamples)):
             x = stage(canvas if i == 1 and self.second_stage_from_input else x)
             outputs.append(up(x))
-        out = self.fuse(torch.cat(outputs, dim=1))
+        if cell_weight is None:
+            out = self.fuse(torch.cat(outputs, dim=1))
+        elif isinstance(self.fuse, nn.Identity):
+            out = cell_linear(outputs, cell_weight.split(self.branch_channels, dim=1))
+        else:
+            out = cell_linear([self.fuse(torch.cat(outputs, dim=1))], [cell_weight])
         if s > 1:
             bs, c, h, w = out.shape
             out = out.reshape(bs // s, s, c, h, w).transpose(1, 2).reshape(bs // s, c, s * h, w)

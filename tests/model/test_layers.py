@@ -12,7 +12,7 @@ from torch import nn
 from pillar_od.config import BackboneConfig, ViewNetConfig
 from pillar_od.model import PillarOD
 from pillar_od.model.backbone import PillarBackbone
-from pillar_od.model.layers import init_he_uniform, upsample
+from pillar_od.model.layers import cell_linear, init_he_uniform, upsample
 from pillar_od.model.view_net import ViewNet
 
 from .conftest import tiny_config
@@ -83,6 +83,84 @@ def test_release_view_net_fuses_and_branches_its_second_stage_from_the_input():
     torch.testing.assert_close(before[:, 8:], after[:, 8:])
     chained = ViewNet(3, ViewNetConfig(channels=8, upsample_channels=8)).eval()
     assert chained.stages[1][0].conv1.in_channels == 8 and unfused.stages[1][0].conv1.in_channels == 3
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_cell_linear_is_the_linear_map_of_the_concatenation(channels_last):
+    """Forward and backward equal ``linear(cat(parts))`` at every cell (float64), and each
+    part's gradient comes back in the part's own layout: no channel slice of a
+    concatenation's gradient, which is strided in channels-last."""
+    g = torch.Generator().manual_seed(0)
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    parts = [torch.randn(2, c, 5, 7, generator=g, dtype=torch.float64).to(memory_format=layout) for c in (3, 4, 2)]
+    weight = torch.randn(6, 9, generator=g, dtype=torch.float64)
+    upstream = torch.randn(2, 6, 5, 7, generator=g, dtype=torch.float64)
+    results = []
+    for split in (False, True):
+        xs = [p.clone().requires_grad_() for p in parts]
+        w = weight.clone().requires_grad_()
+        if split:
+            out = cell_linear(xs, w.split([3, 4, 2], dim=1))
+        else:
+            out = nn.functional.linear(torch.cat(xs, dim=1).permute(0, 2, 3, 1), w).permute(0, 3, 1, 2)
+        out.backward(upstream)
+        results.append((out.detach(), w.grad, *[x.grad for x in xs]))
+        if split:
+            assert out.shape == (2, 6, 5, 7)
+            assert all(x.grad.is_contiguous(memory_format=layout) for x in xs)
+    for got, want in zip(results[1], results[0]):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="2 parts and 1 weights"):
+        cell_linear(parts[:2], [weight])
+
+
+@pytest.mark.parametrize("fuse_channels", [0, 5])
+@pytest.mark.parametrize("sections", [1, 2])
+def test_view_net_through_a_cell_weight_is_its_output_through_that_linear_map(fuse_channels, sections):
+    """``net(canvas, W)`` equals ``W`` at every cell of ``net(canvas)``, forward and
+    backward (float64, training mode), with and without the release's fusing convolution
+    and for a two-section (XZ) canvas."""
+    torch.manual_seed(0)
+    config = ViewNetConfig(embed_channels=3, channels=4, upsample_channels=3, fuse_channels=fuse_channels)
+    net = ViewNet(3, config, sections=sections).double().train()
+    canvas = torch.randn(2, 3, 8 * sections, 8, dtype=torch.float64).to(memory_format=torch.channels_last)
+    weight = torch.randn(6, net.out_channels, dtype=torch.float64)
+    upstream = torch.randn(2, 6, 8 * sections, 8, dtype=torch.float64)
+    results = []
+    for through in (False, True):
+        net.zero_grad()
+        x, w = canvas.clone().requires_grad_(), weight.clone().requires_grad_()
+        if through:
+            out = net(x, w)
+        else:
+            out = nn.functional.linear(net(x).permute(0, 2, 3, 1), w).permute(0, 3, 1, 2)
+        out.backward(upstream)
+        results.append((out.detach(), x.grad, w.grad, *[p.grad.clone() for p in net.parameters()]))
+    for got, want in zip(results[1], results[0]):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+
+
+def test_the_model_fusing_before_the_gather_concatenates_no_view_features(monkeypatch):
+    """With the fusion's first layer before the gather, the view CNNs' stage outputs are
+    never concatenated: the only canvas concatenation left is the backbone's."""
+    model = PillarOD(tiny_config(None, ["model.views=[bev, cyv]"]).model).train()
+    cat, canvas_cats = torch.cat, []
+
+    def counting_cat(tensors, *args, **kwargs):
+        out = cat(tensors, *args, **kwargs)
+        if out.dim() == 4:
+            canvas_cats.append(out.shape[1])
+        return out
+
+    monkeypatch.setattr(torch, "cat", counting_cat)
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(400, 3 + model.config.point_features, generator=g) * 10
+    point_batch = torch.arange(400) % 2
+    for early, expected in ((False, 3), (True, 1)):
+        canvas_cats.clear()
+        model.fuse_before_gather = early
+        model(points, point_batch, 2)
+        assert len(canvas_cats) == expected, (early, canvas_cats)
 
 
 def test_batch_norm_settings_reach_every_layer():
