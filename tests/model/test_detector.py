@@ -200,7 +200,8 @@ def test_the_views_reusing_the_canvas_projection_project_as_they_would_alone(vie
 def test_compiled_dense_networks_compute_what_the_eager_ones_do():
     """``PillarOD.compile_dense`` (``train.compile``) in float64, where rounding cannot hide
     a difference: each view CNN and the backbone give the eager outputs and gradients in
-    training mode (batch statistics, the case train.compile runs), to 1e-9."""
+    training mode (batch statistics, the case train.compile runs), to 1e-9; a view CNN also
+    through a cell weight (the fusion's first layer, as the CUDA default calls it)."""
     import copy
 
     cfg = tiny_config()
@@ -211,20 +212,26 @@ def test_compiled_dense_networks_compute_what_the_eager_ones_do():
     nets.append(("backbone", eager.bev.grid.shape, cfg.model.fusion_channels))
     g = torch.Generator().manual_seed(1)
     for name, (h, w), channels in nets:
-        for training in (True,):
+        cell_weights = [None]
+        if name.startswith("view_nets."):
+            cell_weights.append(
+                torch.randn(6, eager.get_submodule(name).out_channels, generator=g, dtype=torch.float64)
+            )
+        for cell_weight in cell_weights:
             canvas = torch.randn(2, channels, h, w, generator=g, dtype=torch.float64)
             canvas = canvas * (torch.rand(2, 1, h, w, generator=g, dtype=torch.float64) < 0.2)  # sparse, like pillars
             results = []
             for model in (eager, compiled):
-                net = model.get_submodule(name).train(training)
-                out = net(canvas)
+                net = model.get_submodule(name).train()
+                out = net(canvas) if cell_weight is None else net(canvas, cell_weight)
                 weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
                 grads = torch.autograd.grad((out * weights).sum(), list(net.parameters()))
                 results.append((out, grads))
             (want, want_grads), (got, got_grads) = results
-            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9, msg=f"{name} (training={training})")
+            case = f"{name} (cell weight: {cell_weight is not None})"
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9, msg=case)
             for a, b in zip(got_grads, want_grads):
-                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"{name} gradients (training={training})")
+                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"{case} gradients")
 
 
 def test_union_of_intervals_merges_overlapping_and_touching_half_open_ranges():
