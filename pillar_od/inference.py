@@ -193,11 +193,13 @@ def unmasked_concat_options() -> dict[str, Any]:
     masked kernel over the whole output: the limits on the inputs of such a kernel, at 0
     (those this torch has; older versions have only ``max_pointwise_cat_inputs``).
 
-    On CUDA Inductor's default fuses a concatenation of pointwise results (the view CNNs'
-    three batch-normed upsampling branches) into a kernel that, at every output element,
-    computes every branch's batch norm behind a mask and keeps one: in the compiled bf16
-    frame two such kernels took 0.44 ms each (H200, 2026-12-24, docs/benchmarks.md). The CPU
-    always takes the copies. Not the default until measured against it."""
+    On CUDA Inductor's default fuses a concatenation of pointwise results (three batch-normed
+    upsampling branches) into a kernel that, at every output element, computes every
+    branch's batch norm behind a mask and keeps one: in the compiled bf16 frame the view
+    CNNs' two such kernels took 0.44 ms each and the backbone's 0.11 ms (H200, 2026-12-24,
+    docs/benchmarks.md). The view CNNs no longer concatenate on CUDA (``ViewNet`` with a cell
+    weight), so the backbone's is what is left for these options. The CPU always takes the
+    copies. Not the default until measured against it."""
     from torch._inductor import config as inductor_config
 
     names = ("max_pointwise_cat_inputs", "max_complex_pointwise_cat_inputs")

@@ -351,8 +351,8 @@ def test_cuda_compiled_masked_forward_gives_the_eager_maps(options):
     """The masked forward compiled as one graph (fullgraph=True, our ops through their fake
     kernels) computes the eager forward's head maps on a padded batch, TF32 off on both sides
     so that the tolerance measures the fused kernels' rounding alone; also with
-    :func:`~pillar_od.inference.unmasked_concat_options`, which changes how CUDA lowers the view
-    CNNs' concatenations."""
+    :func:`~pillar_od.inference.unmasked_concat_options`, which changes how CUDA lowers the
+    backbone's concatenation."""
     cfg = tiny_config(None, [])
     model = eval_model(cfg).cuda()
     batch = two_frames(cfg)
