@@ -7,7 +7,7 @@
 #   bash tools/gpu_checks.sh                 # build + tests + benchmarks
 #   bash tools/gpu_checks.sh tests bench_ops # only some steps (build always runs first)
 #
-# Steps: tests, bench_ops, bench_decoration, bench_model, bench_train (the training step; see
+# Steps: tests, bench_ops, bench_decoration, bench_layers, bench_model, bench_train (the training step; see
 # BENCH_TRAIN_ARGS and .baseline*/), train (a short synthetic_full run; see
 # TRAIN_ARGS), headings (tools/compare_headings.py; see HEADING_ARGS), ablate (tools/ablate.py;
 # see ABLATE_ARGS: the table and its options; ABLATE_TIMEOUT), ablate_bg (the same, started
@@ -82,6 +82,11 @@ fi
 if want bench_decoration; then
   step "decoration benchmark (fused op against the torch chain, Waymo-scale frame)"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_decoration.py --device cuda --json "$OUT/bench_decoration.json" 2>&1 | tee "$OUT/bench_decoration.txt"
+  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+fi
+if want bench_layers; then
+  step "layer benchmarks (cuDNN convolutions against their matrix-product forms)"
+  timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_layers.py --device cuda --json "$OUT/bench_layers.json" 2>&1 | tee "$OUT/bench_layers.txt"
   [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then
