@@ -151,7 +151,16 @@ class PillarOD(nn.Module):
         eager: their sizes change with every frame and their work is our own kernels.
         ``Module.compile`` keeps the parameter names, so state dicts, the EMA and
         checkpoints are the same as without it.
+
+        Static shapes (``dynamic=False``; ``dynamic=True`` is refused). The view CNNs share one
+        ``forward``, so otherwise the second view's canvas would make torch.compile recompile
+        that code with symbolic sizes (automatic dynamic shapes) for a shape that never
+        changes; and with symbolic sizes Inductor (torch 2.13) fails to order the strides of
+        :class:`~pillar_od.model.layers.PatchUpsample`'s output after a stride-2 stage.
         """
+        if options.get("dynamic"):
+            raise ValueError("compile_dense: dynamic=True; the dense networks compile for static shapes only")
+        options["dynamic"] = False
         for net in self.view_nets.values():
             net.compile(**options)
         self.backbone.compile(**options)

@@ -39,7 +39,7 @@ def upsample(in_channels: int, out_channels: int, factor: int, kernel: int = 0, 
         if factor == 1:
             layer = nn.Conv2d(in_channels, out_channels, 1, bias=bias)
         else:
-            layer = nn.ConvTranspose2d(in_channels, out_channels, factor, stride=factor, bias=bias)
+            layer = PatchUpsample(in_channels, out_channels, factor, bias=bias)
     elif factor == 1:
         layer = nn.Conv2d(in_channels, out_channels, kernel, padding=kernel // 2, bias=bias)
     else:
@@ -97,6 +97,72 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
         out = cells @ weight.t() if out is None else torch.addmm(out, cells, weight.t())
     assert out is not None
     return out.reshape(b, h, w, -1).permute(0, 3, 1, 2)
+
+
+def patch_upsample(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``conv_transpose2d(x, weight, bias, stride=k)`` for a ``k x k`` kernel at stride ``k``,
+    as one matrix product over the input cells and a depth-to-space copy.
+
+    ``x``: ``[B, C_in, h, w]``; ``weight``: ``[C_in, C_out, k, k]`` (``ConvTranspose2d``'s
+    layout); ``bias``: ``[C_out]`` or None. Returns ``[B, C_out, h k, w k]`` in channels-last
+    memory whatever ``x``'s layout (a view of a ``[B, h k, w k, C_out]`` tensor).
+
+    Kernel equal to stride means the output patches never overlap: input cell ``(i, j)``
+    alone makes the ``k x k`` patch at ``(i k, j k)``, ``patch[c, a, b] = sum_d x[d] W[d, c,
+    a, b]``. So the layer is ``[B h w, C_in] @ [C_in, k k C_out]`` and a copy that moves each
+    cell's ``k x k`` patch to its place. Why not the convolution: cuDNN computes this
+    layer's weight gradient with a generic implicit-GEMM kernel (see docs/benchmarks.md for
+    the measurement); here it is a matrix product with the cells as the reduction.
+    """
+    if weight.dim() != 4 or weight.shape[2] != weight.shape[3] or x.dim() != 4 or x.shape[1] != weight.shape[0]:
+        raise ValueError(
+            f"patch_upsample: x {tuple(x.shape)} and weight {tuple(weight.shape)}; expected x [B, C_in, h, w] "
+            "and weight [C_in, C_out, k, k]"
+        )
+    b, c_in, h, w = x.shape
+    c_out, k = weight.shape[1], weight.shape[2]
+    cells = x.permute(0, 2, 3, 1).reshape(b * h * w, c_in)
+    # Columns ordered (a, b, C_out): each output row of the patch is then C_out-contiguous
+    # runs of k cells, which the depth-to-space copy moves as whole rows.
+    columns = weight.permute(0, 2, 3, 1).reshape(c_in, k * k * c_out)
+    if bias is None:
+        patches = cells @ columns
+    else:
+        patches = torch.addmm(bias.repeat(k * k), cells, columns)
+    # [B h, w, a, (b, C_out)] -> [B h, a, w, (b, C_out)]: one transposition of whole rows.
+    out = patches.view(b * h, w, k, k * c_out).transpose(1, 2).reshape(b, h * k, w * k, c_out)
+    return out.permute(0, 3, 1, 2)
+
+
+def computes_in_float32_on_cuda(x: torch.Tensor) -> bool:
+    """Whether an operation on ``x`` here runs in float32 on a CUDA device: ``x`` is float32
+    and no autocast to a lower precision is active for its device."""
+    if x.device.type != "cuda":
+        return False
+    if torch.is_autocast_enabled(x.device.type):
+        return torch.get_autocast_dtype(x.device.type) == torch.float32
+    return x.dtype == torch.float32
+
+
+class PatchUpsample(nn.ConvTranspose2d):
+    """``nn.ConvTranspose2d(in_channels, out_channels, factor, stride=factor)``, the same
+    parameters and state dict, computed by :func:`patch_upsample`: ``[B, in, H, W] -> [B,
+    out, H factor, W factor]``, channels-last.
+
+    Except in float32 on CUDA, where it stays the convolution: cuDNN runs that in TF32
+    (torch's default for convolutions, as for every other convolution of the model), while
+    the matrix product would run in full float32 (torch's default for matrix products),
+    several times slower for these shapes."""
+
+    def __init__(self, in_channels: int, out_channels: int, factor: int, bias: bool = True):
+        super().__init__(in_channels, out_channels, factor, stride=factor, bias=bias)
+
+    def forward(self, input: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
+        if output_size is not None:
+            raise ValueError("PatchUpsample: output_size is fixed by the factor; pass None")
+        if computes_in_float32_on_cuda(input):
+            return super().forward(input)
+        return patch_upsample(input, self.weight, self.bias)
 
 
 def set_batch_norm(module: nn.Module, momentum: float, eps: float) -> None:

@@ -12,7 +12,14 @@ from torch import nn
 from pillar_od.config import BackboneConfig, ViewNetConfig
 from pillar_od.model import PillarOD
 from pillar_od.model.backbone import PillarBackbone
-from pillar_od.model.layers import cell_linear, init_he_uniform, upsample
+from pillar_od.model.layers import (
+    PatchUpsample,
+    cell_linear,
+    computes_in_float32_on_cuda,
+    init_he_uniform,
+    patch_upsample,
+    upsample,
+)
 from pillar_od.model.view_net import ViewNet
 
 from .conftest import tiny_config
@@ -112,6 +119,65 @@ def test_cell_linear_is_the_linear_map_of_the_concatenation(channels_last):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="2 parts and 1 weights"):
         cell_linear(parts[:2], [weight])
+
+
+@pytest.mark.parametrize("factor", [1, 2, 4])
+@pytest.mark.parametrize("channels_last", [True, False])
+@pytest.mark.parametrize("bias", [True, False])
+def test_patch_upsample_is_the_transposed_convolution_at_its_kernel_stride(factor, channels_last, bias):
+    """Forward and backward (input, weight, bias) equal ``conv_transpose2d`` with kernel =
+    stride in float64; the output is channels-last whatever the input's layout."""
+    g = torch.Generator().manual_seed(factor)
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    x0 = torch.randn(2, 5, 3, 7, generator=g, dtype=torch.float64).to(memory_format=layout)
+    w0 = torch.randn(5, 6, factor, factor, generator=g, dtype=torch.float64)
+    b0 = torch.randn(6, generator=g, dtype=torch.float64) if bias else None
+    upstream = torch.randn(2, 6, 3 * factor, 7 * factor, generator=g, dtype=torch.float64)
+    results = []
+    for op in (lambda x, w, b: nn.functional.conv_transpose2d(x, w, b, stride=factor), patch_upsample):
+        x, w = x0.clone().requires_grad_(), w0.clone().requires_grad_()
+        b = None if b0 is None else b0.clone().requires_grad_()
+        out = op(x, w, b)
+        out.backward(upstream)
+        results.append((out.detach(), x.grad, w.grad) + (() if b is None else (b.grad,)))
+    assert results[1][0].is_contiguous(memory_format=torch.channels_last)
+    for got, want in zip(results[1], results[0]):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match=r"expected x \[B, C_in, h, w\] and weight \[C_in, C_out, k, k\]"):
+        patch_upsample(x0, w0.transpose(0, 1))
+
+
+def test_kernel_stride_upsampling_is_a_patch_upsample_with_the_transposed_convolutions_state():
+    layer = upsample(4, 6, 2, bn_relu=False)
+    assert isinstance(layer, PatchUpsample) and isinstance(layer, nn.ConvTranspose2d)
+    assert {k: v.shape for k, v in layer.state_dict().items()} == {
+        k: v.shape for k, v in nn.ConvTranspose2d(4, 6, 2, stride=2).state_dict().items()
+    }
+    assert not computes_in_float32_on_cuda(torch.ones(2))  # the CPU takes the matrix product
+
+
+@pytest.mark.cuda
+def test_patch_upsample_on_cuda_is_the_convolution_in_float32_and_the_product_in_bf16():
+    """In float32 on CUDA the layer is cuDNN's (TF32) convolution itself, bit for bit; under
+    bf16 autocast it is the matrix-product form, equal to the convolution to bf16 rounding,
+    with the transposed convolution's gradients."""
+    torch.manual_seed(0)
+    layer = PatchUpsample(32, 16, 4).cuda()
+    x = torch.randn(2, 32, 20, 24, device="cuda").to(memory_format=torch.channels_last)
+    assert computes_in_float32_on_cuda(x)
+    reference = nn.functional.conv_transpose2d(x, layer.weight, layer.bias, stride=4)
+    assert torch.equal(layer(x), reference)
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        assert not computes_in_float32_on_cuda(x)
+        got = layer(x)
+        want = nn.functional.conv_transpose2d(x, layer.weight, layer.bias, stride=4)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got.float(), want.float(), rtol=2e-2, atol=2e-2)
+    grads = []
+    for form in (lambda: got, lambda: want):
+        upstream = torch.randn(got.shape, device="cuda", generator=torch.Generator("cuda").manual_seed(1))
+        grads.append(torch.autograd.grad((form().float() * upstream).sum(), [layer.weight], retain_graph=True)[0])
+    torch.testing.assert_close(grads[0], grads[1], rtol=2e-2, atol=2e-1)
 
 
 @pytest.mark.parametrize("fuse_channels", [0, 5])

@@ -36,14 +36,18 @@ def cropped_frame():
     return frame
 
 
-# head type -> (extra settings, the AP it must exceed). The point head's many votes per box
-# converge more slowly on the centre offsets; in metres (not over the prior's diagonal) they
-# get a larger share of the gradient and the 120 steps suffice for most of the frame's boxes.
+# head type -> (extra settings, the AP it must exceed, steps). The point head's many votes
+# per box converge more slowly on the centre offsets (in metres, not over the prior's
+# diagonal, they get a larger share of the gradient). At 120 steps its AP depended on the
+# seed: seeds 0-7 gave 0.42-1.0, 4 or 5 of 8 above 0.75, and a change of rounding alone
+# (an equal-in-float64 form of the upsampling) flipped seed 0. At 300 steps all eight gave
+# 0.73 or more (seven of them above 0.75), so 0.7 holds with a margin; a head that does not
+# learn stays near 0.
 HEADS = {
-    "pillar": ([], 0.9),
-    "pillar_center_region": (["loss.center_region=0.5"], 0.9),
-    "anchor": (["model.head.type=anchor"], 0.9),
-    "point": (["model.head.type=point", "model.head.position_scale=metres"], 0.75),
+    "pillar": ([], 0.9, 120),
+    "pillar_center_region": (["loss.center_region=0.5"], 0.9, 120),
+    "anchor": (["model.head.type=anchor"], 0.9, 120),
+    "point": (["model.head.type=point", "model.head.position_scale=metres"], 0.7, 300),
 }
 
 
@@ -61,7 +65,7 @@ def one_thread():
 @pytest.mark.parametrize("head", sorted(HEADS))
 def test_overfitting_one_frame_reaches_ap_close_to_one(head, one_thread):
     torch.manual_seed(0)
-    settings, min_ap = HEADS[head]
+    settings, min_ap, steps = HEADS[head]
     cfg = tiny_config(
         None,
         [
@@ -82,7 +86,7 @@ def test_overfitting_one_frame_reaches_ap_close_to_one(head, one_thread):
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     task = build_task(cfg)
     losses = []
-    for _ in range(120):
+    for _ in range(steps):
         output = model(batch.points, batch.point_batch, 1)
         loss = task.loss(output, batch)
         optimizer.zero_grad()
