@@ -217,7 +217,9 @@ def check_compile_options(options: dict[str, Any] | None, compile_frame: bool) -
         raise ValueError(f"compile_options must be a dict of Inductor options, got {type(options).__name__}")
     from torch._inductor import config as inductor_config
 
-    unknown = sorted(str(k) for k in options if not isinstance(k, str) or not hasattr(inductor_config, k))
+    # The flat names torch.compile's options take, nested ones dotted ("triton.cudagraphs").
+    known = inductor_config.get_config_copy()
+    unknown = sorted(str(k) for k in options if not isinstance(k, str) or k not in known)
     if unknown:
         raise ValueError(f"compile_options: not Inductor options of this torch ({torch.__version__}): {unknown}")
     return dict(options)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from pillar_od.inference import Detector, unmasked_concat_options
+from pillar_od.inference import Detector, check_compile_options, unmasked_concat_options
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.decode import PaddedDetections, nms_per_class, padded_nms_per_class
 
@@ -241,6 +241,13 @@ def test_detector_over_capacity_runs_the_default_path_with_a_warning():
         np.testing.assert_array_equal(a, b)
 
 
+def test_compile_options_take_nested_inductor_names_dotted():
+    """As torch.compile's ``options`` do: "triton.cudagraphs" is Inductor's
+    ``config.triton.cudagraphs``."""
+    options = {"triton.cudagraphs": False, "max_autotune": False}
+    assert check_compile_options(options, compile_frame=True) == options
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -253,6 +260,10 @@ def test_detector_over_capacity_runs_the_default_path_with_a_warning():
         (
             {"capacity": 100, "compile_frame": True, "compile_options": {"max_pointwise_cat_input": 0}},
             r"not Inductor options of this torch .*\['max_pointwise_cat_input'\]",
+        ),
+        (
+            {"capacity": 100, "compile_frame": True, "compile_options": {"triton.cudagraph": True}},
+            r"\['triton.cudagraph'\]",
         ),
         ({"capacity": 100, "compile_frame": True, "compile_options": [("a", 1)]}, "must be a dict"),
     ],
