@@ -144,15 +144,27 @@ def computes_in_float32_on_cuda(x: torch.Tensor) -> bool:
     return x.dtype == torch.float32
 
 
+#: Devices where :class:`PatchUpsample` computes by the matrix product; elsewhere it is the
+#: convolution. CUDA joins once ``tools/bench_layers.py`` has timed both forms on a GPU and
+#: the product is the faster (docs/benchmarks.md): the profile that motivated it is of the
+#: weight gradient, and the forward alone may go either way.
+PATCH_PRODUCT_DEVICES = frozenset({"cpu"})
+
+
+def uses_patch_product(x: torch.Tensor) -> bool:
+    """Whether :class:`PatchUpsample` computes ``x``'s upsampling as the matrix product: on
+    the devices of :data:`PATCH_PRODUCT_DEVICES`, except in float32 on CUDA, where cuDNN's
+    convolution runs in TF32 (torch's default for convolutions, as for every other
+    convolution of the model) while a matrix product would run in full float32 (torch's
+    default for matrix products)."""
+    return x.device.type in PATCH_PRODUCT_DEVICES and not computes_in_float32_on_cuda(x)
+
+
 class PatchUpsample(nn.ConvTranspose2d):
     """``nn.ConvTranspose2d(in_channels, out_channels, factor, stride=factor)``, the same
-    parameters and state dict, computed by :func:`patch_upsample`: ``[B, in, H, W] -> [B,
-    out, H factor, W factor]``, channels-last.
-
-    Except in float32 on CUDA, where it stays the convolution: cuDNN runs that in TF32
-    (torch's default for convolutions, as for every other convolution of the model), while
-    the matrix product would run in full float32 (torch's default for matrix products),
-    several times slower for these shapes."""
+    parameters and state dict, computed by :func:`patch_upsample` where
+    :func:`uses_patch_product` says so: ``[B, in, H, W] -> [B, out, H factor, W factor]``,
+    channels-last."""
 
     def __init__(self, in_channels: int, out_channels: int, factor: int, bias: bool = True):
         super().__init__(in_channels, out_channels, factor, stride=factor, bias=bias)
@@ -160,7 +172,7 @@ class PatchUpsample(nn.ConvTranspose2d):
     def forward(self, input: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
         if output_size is not None:
             raise ValueError("PatchUpsample: output_size is fixed by the factor; pass None")
-        if computes_in_float32_on_cuda(input):
+        if not uses_patch_product(input):
             return super().forward(input)
         return patch_upsample(input, self.weight, self.bias)
 

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from pillar_od.config import BackboneConfig, ViewNetConfig
-from pillar_od.model import PillarOD
+from pillar_od.model import PillarOD, layers
 from pillar_od.model.backbone import PillarBackbone
 from pillar_od.model.layers import (
     PatchUpsample,
@@ -19,6 +19,7 @@ from pillar_od.model.layers import (
     init_he_uniform,
     patch_upsample,
     upsample,
+    uses_patch_product,
 )
 from pillar_od.model.view_net import ViewNet
 
@@ -153,22 +154,23 @@ def test_kernel_stride_upsampling_is_a_patch_upsample_with_the_transposed_convol
     assert {k: v.shape for k, v in layer.state_dict().items()} == {
         k: v.shape for k, v in nn.ConvTranspose2d(4, 6, 2, stride=2).state_dict().items()
     }
-    assert not computes_in_float32_on_cuda(torch.ones(2))  # the CPU takes the matrix product
+    assert uses_patch_product(torch.ones(2)) and not computes_in_float32_on_cuda(torch.ones(2))
 
 
 @pytest.mark.cuda
-def test_patch_upsample_on_cuda_is_the_convolution_in_float32_and_the_product_in_bf16():
-    """In float32 on CUDA the layer is cuDNN's (TF32) convolution itself, bit for bit; under
-    bf16 autocast it is the matrix-product form, equal to the convolution to bf16 rounding,
-    with the transposed convolution's gradients."""
+def test_patch_upsample_on_cuda_is_the_convolution_in_float32_and_the_product_in_bf16(monkeypatch):
+    """With CUDA among the product's devices: in float32 the layer is cuDNN's (TF32)
+    convolution itself, bit for bit; under bf16 autocast it is the matrix-product form,
+    equal to the convolution to bf16 rounding, with the transposed convolution's gradients."""
+    monkeypatch.setattr(layers, "PATCH_PRODUCT_DEVICES", frozenset({"cpu", "cuda"}))
     torch.manual_seed(0)
     layer = PatchUpsample(32, 16, 4).cuda()
     x = torch.randn(2, 32, 20, 24, device="cuda").to(memory_format=torch.channels_last)
-    assert computes_in_float32_on_cuda(x)
+    assert computes_in_float32_on_cuda(x) and not uses_patch_product(x)
     reference = nn.functional.conv_transpose2d(x, layer.weight, layer.bias, stride=4)
     assert torch.equal(layer(x), reference)
     with torch.autocast("cuda", dtype=torch.bfloat16):
-        assert not computes_in_float32_on_cuda(x)
+        assert not computes_in_float32_on_cuda(x) and uses_patch_product(x)
         got = layer(x)
         want = nn.functional.conv_transpose2d(x, layer.weight, layer.bias, stride=4)
     assert got.is_contiguous(memory_format=torch.channels_last)
