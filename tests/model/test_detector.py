@@ -234,6 +234,11 @@ def test_compiled_dense_networks_compute_what_the_eager_ones_do():
                 torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"{case} gradients")
 
 
+def test_compile_dense_compiles_static_shapes_only():
+    with pytest.raises(ValueError, match="compile_dense: dynamic=True"):
+        PillarOD(tiny_config().model).compile_dense(dynamic=True)
+
+
 def test_union_of_intervals_merges_overlapping_and_touching_half_open_ranges():
     assert union_of_intervals([(-3, 3), (-3, 7)]) == [(-3.0, 7.0)]
     assert union_of_intervals([(2, 4), (0, 2), (5, 6)]) == [(0.0, 4.0), (5.0, 6.0)]  # [0,2) + [2,4) = [0,4)
