@@ -52,7 +52,7 @@ CASES = (
 
 
 def layer_forms(kind: str, weight: torch.Tensor):
-    """The two forms of one layer: ``(cudnn(x), matmul(x))``, same weight, no bias (BN
+    """The two forms of one layer: ``(convolution(x), matmul(x))``, same weight, no bias (BN
     follows in the model)."""
     if kind == "transposed":
         k = weight.shape[2]
@@ -82,12 +82,14 @@ def time_case(case, device, dtype_name: str, warmup: int, reps: int) -> dict:
         grad = None
 
         def train(k: int, fn=fn) -> None:
+            # autograd.grad, not backward: accumulating into .grad would add a pass over the
+            # input's gradient to every repetition after the first.
             nonlocal grad
             with autocast:
                 y = fn(xs[k])
             if grad is None:
                 grad = torch.randn_like(y)
-            y.backward(grad)
+            torch.autograd.grad(y, [xs[k], weight], grad)
 
         row[f"{form}_fwd_ms"] = median_ms(forward, device, sets, warmup, reps)
         row[f"{form}_fwd_bwd_ms"] = median_ms(train, device, sets, warmup, reps)
