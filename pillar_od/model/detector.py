@@ -340,7 +340,13 @@ class PillarOD(nn.Module):
         if not early:
             return net(canvas)
         start, end = self._fusion_columns[view.name]
-        return net(canvas, self._fusion_input_layer.weight[:, start:end])
+        weight = self._fusion_input_layer.weight
+        if not torch.is_grad_enabled():
+            # A slice of a parameter made under no_grad claims requires_grad with no grad
+            # function; module hooks that look for one (ModuleTracker, so FlopCounterMode)
+            # raise on such an argument. A slice of the detached weight is a plain tensor.
+            weight = weight.detach()
+        return net(canvas, weight[:, start:end])
 
     def _fuse(
         self, decorated: torch.Tensor, x: torch.Tensor, gathered: list[torch.Tensor], projected: bool

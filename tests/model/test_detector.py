@@ -301,6 +301,22 @@ def test_the_model_fusing_before_the_gather_gives_the_same_maps(views, training)
             torch.testing.assert_close(getattr(outputs[1], name), getattr(outputs[0], name), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("early", [False, True])
+def test_the_forward_under_no_grad_can_have_its_flops_counted(early):
+    """FlopCounterMode (tools/bench_model.py) hooks every module call and asks each argument
+    that requires a gradient for its grad function: the fusion's weight slices that the
+    CUDA default (fuse_before_gather) hands the view CNNs must not claim one under no_grad."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.manual_seed(0)
+    model = PillarOD(tiny_config().model).eval()
+    model.fuse_before_gather = early
+    batch = batch_of_two()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(batch.points, batch.point_batch, batch.batch_size)
+    assert counter.get_total_flops() > 0
+
+
 @pytest.mark.parametrize("views", [["bev", "cyv"], ["bev", "xz"], []])
 def test_inference_scatters_without_argmax_and_gives_the_same_maps(views, monkeypatch):
     """Under no_grad on the CPU every canvas scatter is pillar_ext.scatter_max_values (no
