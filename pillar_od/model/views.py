@@ -45,6 +45,22 @@ class Grid:
     def num_cells(self) -> int:
         return self.shape[0] * self.shape[1]
 
+    @property
+    def cells_per_unit(self) -> tuple[float, float]:
+        """(1 / du, 1 / dv): cells per unit of u and of v."""
+        return 1.0 / self.cell[0], 1.0 / self.cell[1]
+
+    def cell_coordinates(self, uv: torch.Tensor) -> torch.Tensor:
+        """``[N, 2]`` continuous cell coordinates (column, row) of ``uv [N, 2]``: cell
+        ``(c, r)`` spans ``[c, c + 1) x [r, r + 1)``, its centre at ``(c + 0.5, r + 0.5)``.
+
+        By multiplication with :attr:`cells_per_unit`, not division by the cell size: a
+        subtraction and a product round the same way in every kernel (eager CPU and CUDA,
+        Inductor's C++ and Triton; none can contract them into one FMA), whereas Triton's
+        float32 division is approximate (``div.full``), so a compiled frame would put a
+        point on a cell's edge into the neighbouring cell and change its pillar."""
+        return (uv - constant_like(self.origin, uv)) * constant_like(self.cells_per_unit, uv)
+
     def downsample(self, factor: int) -> Grid:
         """The grid of a feature map ``factor`` times coarser (same extent)."""
         h, w = self.shape
@@ -113,10 +129,7 @@ class View(ABC):
 
     def project(self, xyz: torch.Tensor) -> Projection:
         """Cell coordinates and cell index of points ``xyz [N, 3]`` (float32 metres)."""
-        uv = self.view_coordinates(xyz.float())
-        origin = constant_like(self.grid.origin, uv)
-        cell = constant_like(self.grid.cell, uv)
-        coords = (uv - origin) / cell
+        coords = self.grid.cell_coordinates(self.view_coordinates(xyz.float()))
         # Column and row of every point in one pass each (the same integers as one axis at a
         # time, in 6 kernels fewer: inside a CUDA graph each costs a few microseconds).
         cells = coords.floor().long()  # [N, 2] (col, row)

@@ -253,8 +253,7 @@ class CellTargets(Targets):
 def _cell_of(xy: torch.Tensor, grid: Grid) -> tuple[torch.Tensor, torch.Tensor]:
     """``(flat cell index [M], inside [M])`` of the cells holding positions ``xy [M, 2]``."""
     h, w = grid.shape
-    col = torch.floor((xy[:, 0] - grid.origin[0]) / grid.cell[0])
-    row = torch.floor((xy[:, 1] - grid.origin[1]) / grid.cell[1])
+    col, row = grid.cell_coordinates(xy).floor().unbind(1)
     inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
     return (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long(), inside
 

@@ -41,7 +41,6 @@ import pillar_ext
 
 from ..config import ModelConfig
 from ..data.frame import Batch
-from ..devices import constant_like
 from ..model.layers import PointMLP
 from .base import ClassTable, DetectionTask, HeadInputs, LossTerms, Targets, box_coder
 from .box_coder import BoxCoder
@@ -84,9 +83,7 @@ class PointOutput:
 def grid_coordinates(xy: torch.Tensor, grid: Grid) -> torch.Tensor:
     """``[N, 2]`` continuous cell coordinates (column, row) of positions ``xy [N, 2]``
     (metres) on ``grid`` (x along columns, y along rows)."""
-    origin = constant_like(grid.origin, xy)
-    cell = constant_like(grid.cell, xy)
-    return (xy - origin) / cell
+    return grid.cell_coordinates(xy)
 
 
 # Besides the gathered features, each point's MLP sees where the point is: its offset from

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -50,3 +52,41 @@ def test_training_and_detection_on_cuda(tmp_path):
     points = make_frame(0).points.cuda()
     boxes, scores, labels = detector.detect(points)
     assert boxes.device.type == "cuda" and boxes.shape[1] == 7 and len(scores) == len(labels) > 0
+
+
+def _points_near_cell_edges(view, generator: torch.Generator) -> torch.Tensor:
+    """``[N, 3]`` float32 points of ``view``'s range: a random cloud, and for the linear
+    views (BEV, XZ) points on every column edge and within two float32 steps of it."""
+    n = 1_000_000
+    xyz = torch.rand(n, 3, generator=generator) * torch.tensor([150.0, 150.0, 8.0]) - torch.tensor([75.0, 75.0, 3.0])
+    if view.name not in ("bev", "xz"):
+        return xyz
+    w = view.grid.shape[1]
+    edges = (torch.arange(w + 1, dtype=torch.float64) * view.grid.cell[0] + view.grid.origin[0]).float()
+    near = [edges]
+    for direction in (-1.0, 1.0):
+        step = edges
+        for _ in range(2):
+            step = torch.nextafter(step, torch.full_like(step, direction * math.inf))
+            near.append(step)
+    x = torch.cat(near)
+    others = xyz[: x.numel(), 1:]
+    return torch.cat([xyz, torch.cat([x[:, None], others], dim=1)])
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("name", ["bev", "cyv", "spv", "xz"])
+def test_a_compiled_projection_puts_every_point_in_the_eager_cell(name):
+    """The compiled frame (torch.compile, Triton kernels) projects the points as the eager
+    one does, bit for bit: a point whose cell differed would change its pillar's
+    statistics. Triton's float32 division is approximate, which is why
+    ``Grid.cell_coordinates`` multiplies by cells per unit instead of dividing."""
+    from pillar_od.model.views import build_view
+
+    view = build_view(name, tiny_config().model)
+    xyz = _points_near_cell_edges(view, torch.Generator().manual_seed(0)).cuda()
+    eager = view.project(xyz)
+    compiled = torch.compile(view.project, fullgraph=True, dynamic=False)(xyz)
+    moved = int((compiled.cell != eager.cell).sum())
+    assert moved == 0, f"{moved} of {xyz.shape[0]} points in another {name} cell when compiled"
+    assert torch.equal(compiled.coords, eager.coords)
