@@ -78,15 +78,29 @@ def _points_near_cell_edges(view, generator: torch.Generator) -> torch.Tensor:
 @pytest.mark.parametrize("name", ["bev", "cyv", "spv", "xz"])
 def test_a_compiled_projection_puts_every_point_in_the_eager_cell(name):
     """The compiled frame (torch.compile, Triton kernels) projects the points as the eager
-    one does, bit for bit: a point whose cell differed would change its pillar's
-    statistics. Triton's float32 division is approximate, which is why
-    ``Grid.cell_coordinates`` multiplies by cells per unit instead of dividing."""
+    one does: a point in another cell would change its pillar's statistics.
+
+    The linear views (BEV, XZ) bit for bit, points on and beside every column edge
+    included: ``Grid.cell_coordinates`` is a subtraction and a product, which round alike
+    in every kernel (Triton's float32 quotient is approximate, ``div.full``). The angular
+    views' atan2 and acos come from Triton's libdevice, within a few float32 steps of
+    CUDA's: their coordinates agree to that, and a point may change cells only when its
+    eager coordinate is that close to a cell edge."""
     from pillar_od.model.views import build_view
 
     view = build_view(name, tiny_config().model)
     xyz = _points_near_cell_edges(view, torch.Generator().manual_seed(0)).cuda()
     eager = view.project(xyz)
     compiled = torch.compile(view.project, fullgraph=True, dynamic=False)(xyz)
-    moved = int((compiled.cell != eager.cell).sum())
-    assert moved == 0, f"{moved} of {xyz.shape[0]} points in another {name} cell when compiled"
-    assert torch.equal(compiled.coords, eager.coords)
+    moved = compiled.cell != eager.cell
+    if name in ("bev", "xz"):
+        assert int(moved.sum()) == 0, (
+            f"{int(moved.sum())} of {xyz.shape[0]} points in another {name} cell when compiled"
+        )
+        assert torch.equal(compiled.coords, eager.coords)
+        return
+    rtol, atol = 2e-6, 1e-4  # cell units: a few float32 steps of a coordinate up to 2560
+    torch.testing.assert_close(compiled.coords, eager.coords, rtol=rtol, atol=atol)
+    to_edge = (eager.coords - eager.coords.round()).abs()
+    near_edge = (to_edge <= atol + rtol * eager.coords.abs()).any(dim=1)
+    assert not (moved & ~near_edge).any(), f"{int((moved & ~near_edge).sum())} points away from an edge moved cell"
