@@ -17,9 +17,15 @@ Rows:
 - ``1x1 conv``: ``Conv2d`` 1 x 1 (the heads' output layers, the stride-1 upsampling branch)
   against :func:`pillar_od.model.layers.cell_linear`.
 
-Inputs are channels-last, as the model's. Times are medians of CUDA events over
-``--reps`` runs after ``--warmup``; ``diff`` is the largest difference of the two forms'
-outputs relative to the largest output.
+Inputs are channels-last, as the model's, and bf16 in the bf16 rows (the model's
+activations under autocast; the weights stay float32 parameters that autocast casts).
+Times are medians of CUDA events over ``--reps`` runs after ``--warmup``, each run timed
+from an idle GPU: for a small layer that includes the host's launches (autocast and the
+autograd engine's hand-off), which on the lent machines is about 0.8 ms of forward +
+backward whatever the layer. So on CUDA the forward + backward is also given as device
+time (``dev``: the profiler's kernel time per run, no host share) with the longest kernel
+of the convolution's pass, which names the slow weight-gradient kernel. ``diff`` is the
+largest difference of the two forms' outputs relative to the largest output.
 """
 
 from __future__ import annotations
@@ -67,8 +73,9 @@ def time_case(case, device, dtype_name: str, warmup: int, reps: int) -> dict:
     shape = (c_in, c_out, factor, factor) if kind == "transposed" else (c_out, c_in, 1, 1)
     weight = (torch.randn(shape, device=device) * c_in**-0.5).requires_grad_()
     sets = 2
+    x_dtype = torch.bfloat16 if dtype_name == "bf16" else torch.float32
     xs = [
-        torch.randn(b, c_in, h, w, device=device).to(memory_format=torch.channels_last).requires_grad_()
+        torch.randn(b, c_in, h, w, device=device, dtype=x_dtype).to(memory_format=torch.channels_last).requires_grad_()
         for _ in range(sets)
     ]
     row = {"layer": name, "dtype": dtype_name}
@@ -93,9 +100,28 @@ def time_case(case, device, dtype_name: str, warmup: int, reps: int) -> dict:
 
         row[f"{form}_fwd_ms"] = median_ms(forward, device, sets, warmup, reps)
         row[f"{form}_fwd_bwd_ms"] = median_ms(train, device, sets, warmup, reps)
+        if device.type == "cuda":
+            row[f"{form}_fwd_bwd_device_ms"], row[f"{form}_fwd_bwd_longest_kernel"] = device_time(train, sets, reps)
         outs[form] = forward(0).float()
     row["diff"] = ((outs["conv"] - outs["matmul"]).abs().max() / outs["conv"].abs().max()).item()
     return row
+
+
+def device_time(fn, sets: int, runs: int) -> tuple[float, str]:
+    """``(milliseconds of kernel time per run of fn(k), "name: us per call" of the kernel
+    with the most time)`` over ``runs`` runs under the profiler (CUDA only)."""
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for k in range(runs):
+            fn(k % sets)
+        torch.cuda.synchronize()
+    kernels = [e for e in prof.key_averages() if e.device_type == DeviceType.CUDA and e.count]
+    total_us = sum(e.self_device_time_total for e in kernels)
+    longest = max(kernels, key=lambda e: e.self_device_time_total)
+    label = f"{longest.key[:70]}: {longest.self_device_time_total / longest.count:.1f} us x {longest.count // runs}"
+    return total_us / runs / 1e3, label
 
 
 def main() -> None:
@@ -120,6 +146,13 @@ def main() -> None:
                 f"{r['layer']:<22} {r['dtype']:<5} {r['conv_fwd_ms']:>10.3f} {r['matmul_fwd_ms']:>10.3f} "
                 f"{r['conv_fwd_bwd_ms']:>10.3f} {r['matmul_fwd_bwd_ms']:>10.3f} {r['diff']:>9.2e}",
                 flush=True,
+            )
+    if device.type == "cuda":
+        print("\nforward + backward, device time per run (ms), and the convolution's longest kernel")
+        for r in rows:
+            print(
+                f"{r['layer']:<22} {r['dtype']:<5} conv {r['conv_fwd_bwd_device_ms']:>7.3f} "
+                f"matmul {r['matmul_fwd_bwd_device_ms']:>7.3f}  {r['conv_fwd_bwd_longest_kernel']}"
             )
     if args.json:
         args.json.write_text(json.dumps({"device": device_description(device), "rows": rows}, indent=1))

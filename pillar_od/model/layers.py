@@ -145,9 +145,9 @@ def computes_in_float32_on_cuda(x: torch.Tensor) -> bool:
 
 
 #: Devices where :class:`PatchUpsample` computes by the matrix product; elsewhere it is the
-#: convolution. CUDA joins once ``tools/bench_layers.py`` has timed both forms on a GPU and
-#: the product is the faster (docs/benchmarks.md): the profile that motivated it is of the
-#: weight gradient, and the forward alone may go either way.
+#: convolution. Not CUDA: on an H200 (``tools/bench_layers.py``, 2026-12-24,
+#: docs/benchmarks.md) cuDNN's transposed convolution was the faster form in every row,
+#: forward and forward + backward, bf16 and float32.
 PATCH_PRODUCT_DEVICES = frozenset({"cpu"})
 
 
