@@ -134,6 +134,7 @@ def load_table(name: str | Path) -> Table:
 KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
     ("loss", "center_region"): 1.0,
     ("train", "compile_mode"): "default",
+    ("train", "compile_point_mlps"): False,
 }
 
 

@@ -615,6 +615,10 @@ class TrainConfig:
     # their launches from the host's share of the step; "max-autotune-no-cudagraphs" tunes
     # Inductor's kernels first (minutes more compilation). See docs/benchmarks.md.
     compile_mode: Literal["default", "reduce-overhead", "max-autotune-no-cudagraphs"] = "default"
+    # torch.compile of the per-point MLPs (PillarOD.compile_point_mlps), for dynamic point
+    # counts and in torch.compile's default mode whatever compile_mode says (a CUDA graph
+    # would be recorded for every new point count). Independent of train.compile.
+    compile_point_mlps: bool = False
     # cuDNN times its convolution algorithms for each shape it meets and keeps the fastest
     # (CUDA only): the canvases have fixed shapes, so the search runs once in the first steps.
     # Off by default until measured (docs/benchmarks.md): the choice may differ between

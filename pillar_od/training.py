@@ -266,6 +266,8 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
     if tc.compile:
         # After the EMA's copy: evaluation runs the average eagerly.
         model.compile_dense(**({} if tc.compile_mode == "default" else {"mode": tc.compile_mode}))
+    if tc.compile_point_mlps:
+        model.compile_point_mlps()
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = tc.cudnn_benchmark
     lr_start, lr_peak, lr_end = tc.learning_rates(dist.world_size)

@@ -349,10 +349,11 @@ def test_a_training_step_builds_no_tensor_from_host_data(head):
 
 
 @pytest.mark.slow
-def test_compiled_dense_networks_train_like_the_eager_model():
-    """``train.compile``: the same gradients as eager (up to the fused kernels' float
-    rounding), the same losses over two steps, and the same parameter names (checkpoints,
-    EMA)."""
+@pytest.mark.parametrize("setting", ["train.compile=true", "train.compile_point_mlps=true"])
+def test_compiled_networks_train_like_the_eager_model(setting):
+    """``train.compile`` (the dense networks) and ``train.compile_point_mlps``: the same
+    gradients as eager (up to the fused kernels' float rounding), the same losses over two
+    steps, and the same parameter names (checkpoints, EMA)."""
     from pillar_od.data.build import build_dataset
     from pillar_od.data.frame import collate
     from pillar_od.distributed import DistInfo
@@ -361,7 +362,7 @@ def test_compiled_dense_networks_train_like_the_eager_model():
     batches = [collate([frames[0], frames[1]]), collate([frames[2], frames[3]])]
     runs = {}
     for compiled in (False, True):
-        cfg = load_config("synthetic_tiny", [f"train.compile={str(compiled).lower()}"])
+        cfg = load_config("synthetic_tiny", [setting] if compiled else [])
         torch.manual_seed(0)
         state = training.build_state(cfg, DistInfo(), 100, None)
         state.model.train()

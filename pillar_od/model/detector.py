@@ -148,7 +148,8 @@ class PillarOD(nn.Module):
 
         Their inputs are canvases of fixed shape, so each compiles once per batch size, and in
         training the backward of their BN + ReLU chains fuses too. The point-wise stages stay
-        eager: their sizes change with every frame and their work is our own kernels.
+        eager (their sizes change with every frame, and their work is mostly our own
+        kernels), except the per-point MLPs if :meth:`compile_point_mlps` compiles them.
         ``Module.compile`` keeps the parameter names, so state dicts, the EMA and
         checkpoints are the same as without it.
 
@@ -165,6 +166,27 @@ class PillarOD(nn.Module):
             net.compile(**options)
         self.backbone.compile(**options)
         self.heads.compile(**options)
+        return self
+
+    def point_mlps(self) -> list[PointMLP]:
+        """The per-point MLPs: the PointNet, each view's embedding, the point-wise branch and
+        the fusion."""
+        return [self.pointnet, *(cast(PointMLP, m) for m in self.view_embeddings.values()), self.pointwise, self.fusion]
+
+    def compile_point_mlps(self) -> PillarOD:
+        """Compiles the per-point MLPs (:meth:`point_mlps`) in place with ``torch.compile``
+        for dynamic point counts; returns ``self``.
+
+        Each is Linear, BatchNorm1d and ReLU over ``[N, C]`` with N new in every frame.
+        Eager, the training step runs their batch norms as torch's channels-last kernels, a
+        few times the memory floor (docs/benchmarks.md). Compiled, the statistics become one
+        reduction and the normalisation and ReLU one pass, forward and backward.
+
+        Always torch.compile's default mode, never CUDA graphs (``reduce-overhead``): a graph
+        is recorded per input shape, and the point count changes every step. Parameter names
+        are kept, as with :meth:`compile_dense`."""
+        for mlp in self.point_mlps():
+            mlp.compile(dynamic=True)
         return self
 
     def in_range(self, points: torch.Tensor, canvas: Projection | None = None) -> torch.Tensor:

@@ -71,6 +71,14 @@ class PointMLP(nn.Sequential):
         super().__init__(*modules)
         self.out_channels = out_channels
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # Sequential's forward, written here so that ``Module.compile`` has a frame to trace:
+        # Dynamo skips frames in torch's own files, Sequential.forward among them, so a
+        # compiled Sequential would run eagerly (torch 2.13).
+        for layer in self:
+            x = layer(x)
+        return x
+
 
 def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:
     """``[B, K, H, W]``: at every cell, ``sum_k weights[k] @ parts[k][b, :, h, w]``, i.e. the

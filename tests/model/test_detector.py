@@ -234,6 +234,54 @@ def test_compiled_dense_networks_compute_what_the_eager_ones_do():
                 torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"{case} gradients")
 
 
+@pytest.mark.slow
+def test_compiled_point_mlps_compute_what_the_eager_ones_do_at_every_point_count():
+    """``PillarOD.compile_point_mlps`` (``train.compile_point_mlps``) in float64 and training
+    mode (batch statistics): each per-point MLP gives the eager outputs and gradients to
+    1e-9 at three point counts, the second and third through the same dynamic-shape graph;
+    the parameter names stay those of the eager model."""
+    import copy
+
+    from torch._dynamo.utils import counters
+
+    torch.manual_seed(0)
+    eager = PillarOD(tiny_config().model).double().train()
+    compiled = copy.deepcopy(eager).compile_point_mlps()
+    graphs_before = counters["stats"]["unique_graphs"]
+    assert list(compiled.state_dict()) == list(eager.state_dict())
+    g = torch.Generator().manual_seed(1)
+    for k, (want_mlp, got_mlp) in enumerate(zip(eager.point_mlps(), compiled.point_mlps())):
+        width = want_mlp[0].in_features
+        for n in (300, 517, 1201):
+            x = torch.randn(n, width, generator=g, dtype=torch.float64)
+            results = []
+            for mlp in (want_mlp, got_mlp):
+                out = mlp(x)
+                weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(n), dtype=torch.float64)
+                results.append((out, torch.autograd.grad((out * weights).sum(), list(mlp.parameters()))))
+            (want, want_grads), (got, got_grads) = results
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9, msg=f"MLP {k}, {n} points")
+            for a, b in zip(got_grads, want_grads):
+                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=f"MLP {k}, {n} points, gradients")
+    # The MLPs were traced (a compile that silently ran eagerly would pass the comparisons):
+    # one graph at least for each shape of MLP; MLPs of one shape may share a graph.
+    shapes = {(m[0].in_features, m[0].out_features) for m in compiled.point_mlps()}
+    assert counters["stats"]["unique_graphs"] - graphs_before >= len(shapes)
+
+
+def test_point_mlps_are_the_models_five_per_point_mlps():
+    model = PillarOD(tiny_config().model)
+    mlps = model.point_mlps()
+    assert len(mlps) == 3 + len(model.views)
+    names = {id(m): name for name, m in model.named_modules()}
+    assert [names[id(m)] for m in mlps] == [
+        "pointnet",
+        *(f"view_embeddings.{v.name}" for v in model.views),
+        "pointwise",
+        "fusion",
+    ]
+
+
 def test_compile_dense_compiles_static_shapes_only():
     with pytest.raises(ValueError, match="compile_dense: dynamic=True"):
         PillarOD(tiny_config().model).compile_dense(dynamic=True)
