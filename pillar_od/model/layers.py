@@ -85,8 +85,8 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
     linear map ``cat(weights, 1)`` of the channel concatenation of ``parts``, without making
     that concatenation. ``parts[k]``: ``[B, C_k, H, W]``; ``weights[k]``: ``[K, C_k]``.
 
-    Matrix products over the cells (``mm``, then ``addmm`` accumulating into the same
-    output), not 1 x 1 convolutions: cuDNN convolutions use TF32 in float32 by default,
+    Matrix products over the cells (``mm``, then ``addmm_`` accumulating into the same
+    output in place), not 1 x 1 convolutions: cuDNN convolutions use TF32 in float32 by default,
     matrix products do not, so float32 keeps the precision of a linear layer. For
     channels-last parts the cells are a view (no copy), and so is the channels-last output.
 
@@ -102,7 +102,15 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
     out: torch.Tensor | None = None
     for part, weight in zip(parts, weights):
         cells = part.permute(0, 2, 3, 1).reshape(b * h * w, part.shape[1])
-        out = cells @ weight.t() if out is None else torch.addmm(out, cells, weight.t())
+        if out is None:
+            out = cells @ weight.t()
+        else:
+            # In place: torch.addmm(out, ...) copies ``out`` into a new result first, a
+            # canvas-sized copy for every part after the first (the H200 frame's profile has
+            # four a frame). The products' backward needs their inputs only, so autograd lets
+            # the sum overwrite them. Autocast casts the first product's operands but no
+            # in-place op's, so these take the sum's dtype here.
+            out.addmm_(cells.to(out.dtype), weight.t().to(out.dtype))
     assert out is not None
     return out.reshape(b, h, w, -1).permute(0, 3, 1, 2)
 

@@ -122,6 +122,47 @@ def test_cell_linear_is_the_linear_map_of_the_concatenation(channels_last):
         cell_linear(parts[:2], [weight])
 
 
+def test_cell_linear_accumulates_in_place_without_copying_the_sum():
+    """After the first product every part adds into the same output (``addmm_``): an
+    out-of-place ``addmm`` would first copy the running sum, a canvas-sized copy per part."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Ops(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.names = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.names.append(func.__name__)
+            return func(*args, **(kwargs or {}))
+
+    parts = [torch.randn(2, c, 5, 7).to(memory_format=torch.channels_last).requires_grad_() for c in (3, 4, 2)]
+    weight = torch.randn(6, 9, requires_grad=True)
+    with Ops() as ops:
+        out = cell_linear(parts, weight.split([3, 4, 2], dim=1))
+    assert ops.names.count("addmm_.default") == 2
+    assert not {"addmm.default", "copy_.default", "clone.default"} & set(ops.names), ops.names
+    out.sum().backward()  # autograd accepts the in-place sum
+    assert all(p.grad is not None for p in parts) and weight.grad is not None
+
+
+@pytest.mark.parametrize("part_dtype", [torch.bfloat16, torch.float32])
+def test_cell_linear_under_autocast_sums_in_the_autocast_dtype(part_dtype):
+    """Under bf16 autocast (the model's training and inference), with float32 weights (the
+    parameters) and parts of either dtype: the sum is bf16, as autocast's product would be,
+    within bf16 rounding of the float64 map; the gradients reach the float32 weight."""
+    g = torch.Generator().manual_seed(0)
+    parts = [torch.randn(2, c, 6, 5, generator=g).to(part_dtype).requires_grad_() for c in (8, 8, 8)]
+    weight = torch.randn(4, 24, generator=g, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = cell_linear(parts, weight.split(8, dim=1))
+    assert out.dtype == torch.bfloat16
+    want = torch.einsum("bchw,kc->bkhw", torch.cat([p.double() for p in parts], 1), weight.double())
+    torch.testing.assert_close(out.double(), want, rtol=0.03, atol=0.05)
+    out.float().sum().backward()
+    assert weight.grad is not None and weight.grad.dtype == torch.float32
+
+
 @pytest.mark.parametrize("factor", [1, 2, 4])
 @pytest.mark.parametrize("channels_last", [True, False])
 @pytest.mark.parametrize("bias", [True, False])
