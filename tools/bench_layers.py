@@ -21,8 +21,8 @@ Inputs are channels-last, as the model's, and bf16 in the bf16 rows (the model's
 activations under autocast; the weights stay float32 parameters that autocast casts).
 Times are medians of CUDA events over ``--reps`` runs after ``--warmup``, each run timed
 from an idle GPU: for a small layer that includes the host's launches (autocast and the
-autograd engine's hand-off), which on the lent machines is about 0.8 ms of forward +
-backward whatever the layer. So on CUDA the forward + backward is also given as device
+autograd engine's hand-off). On the H200 of 2026-12-24 every bf16 forward + backward took
+0.8-1.0 ms whatever the layer, most likely that. So on CUDA the forward + backward is also given as device
 time (``dev``: the profiler's kernel time per run, no host share) with the longest kernel
 of the convolution's pass, which names the slow weight-gradient kernel. ``diff`` is the
 largest difference of the two forms' outputs relative to the largest output.

@@ -57,8 +57,9 @@ class Grid:
         By multiplication with :attr:`cells_per_unit`, not division by the cell size: a
         subtraction and a product round the same way in every kernel (eager CPU and CUDA,
         Inductor's C++ and Triton; none can contract them into one FMA), whereas Triton's
-        float32 division is approximate (``div.full``), so a compiled frame would put a
-        point on a cell's edge into the neighbouring cell and change its pillar."""
+        float32 division is approximate (``div.full``), so a compiled frame could put a
+        point on a cell's edge into the neighbouring cell and change its pillar (the
+        compiled decoration stage did before this change: docs/benchmarks.md)."""
         return (uv - constant_like(self.origin, uv)) * constant_like(self.cells_per_unit, uv)
 
     def downsample(self, factor: int) -> Grid:
