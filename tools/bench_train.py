@@ -8,7 +8,8 @@ targets, loss, backward, clipping, Adam, schedule, EMA), and what feeds it.
     python tools/bench_train.py --variant compiled train.compile=true --variant b4 train.batch_size=4
 
 Reports per preset: milliseconds per step (median of ``--iters``), frames/s, peak device
-memory, and with ``--profile`` the operators by device and by host time plus the host
+memory (allocated, and reserved by the caching allocator: the latter counts CUDA graphs'
+pools, which ``train.compile_mode=reduce-overhead`` allocates in), and with ``--profile`` the operators by device and by host time plus the host
 synchronisations per step (``aten::_local_scalar_dense``: ``.item()``/``bool(tensor)``;
 ``aten::nonzero``; ``cudaStreamSynchronize``), which stall the CPU until the GPU has caught
 up and leave the GPU idle while the next kernels are queued. ``--loader`` times the
@@ -98,6 +99,11 @@ def bench_preset(preset: str, args, device: torch.device, variant: tuple[str, li
         "step_ms": step_ms,
         "frames_per_s": b * 1e3 / step_ms,
         "peak_memory_mb": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
+        # What the caching allocator held at most, CUDA graphs' private pools included. A
+        # replay allocates nothing: its tensors live in the pool that the warm-up's recording
+        # reserved, so allocated memory probably misses them (reduce-overhead read 3.1 GB
+        # allocated against eager's 7.8 on 2026-12-24).
+        "peak_reserved_mb": torch.cuda.max_memory_reserved(device) / 2**20 if device.type == "cuda" else None,
     }
     if args.loader:
         result["loader_frames_per_s"] = loader_pace(cfg, device, args.loader_batches)
@@ -172,7 +178,9 @@ def main(argv=None) -> int:
         for variant in variants:
             r = bench_preset(preset, args, device, variant)
             measured.append((preset, variant, r))
-            mem = f"{r['peak_memory_mb']:.0f} MB" if r["peak_memory_mb"] is not None else "-"
+            mem = "-"
+            if r["peak_memory_mb"] is not None:
+                mem = f"{r['peak_memory_mb']:.0f} MB (reserved {r['peak_reserved_mb']:.0f} MB)"
             label = f"{preset} [{variant[0]}: {' '.join(variant[1])}]" if variant[0] else preset
             line = (
                 f"{label}: batch {r['batch']} {r['dtype']}, {r['points_per_frame']:.0f} points/frame: "
