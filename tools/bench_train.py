@@ -9,7 +9,8 @@ targets, loss, backward, clipping, Adam, schedule, EMA), and what feeds it.
 
 Reports per preset: milliseconds per step (median of ``--iters``), frames/s, peak device
 memory (allocated, and reserved by the caching allocator: the latter counts CUDA graphs'
-pools, which ``train.compile_mode=reduce-overhead`` allocates in), and with ``--profile`` the operators by device and by host time plus the host
+pools, which ``train.compile_mode=reduce-overhead`` allocates in), and with ``--profile``
+the operators by device and by host time plus the host
 synchronisations per step (``aten::_local_scalar_dense``: ``.item()``/``bool(tensor)``;
 ``aten::nonzero``; ``cudaStreamSynchronize``), which stall the CPU until the GPU has caught
 up and leave the GPU idle while the next kernels are queued. ``--loader`` times the

@@ -32,7 +32,6 @@ points of one object vote for nearly the same box and NMS keeps the best.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -53,9 +52,6 @@ from .decode import (
     top_candidates,
 )
 from .pillar import init_prediction_layers
-
-if TYPE_CHECKING:
-    from ..model.views import Grid
 
 
 @dataclass
@@ -78,12 +74,6 @@ class PointOutput:
     point_batch: torch.Tensor
     batch_size: int
     point_mask: torch.Tensor | None = None
-
-
-def grid_coordinates(xy: torch.Tensor, grid: Grid) -> torch.Tensor:
-    """``[N, 2]`` continuous cell coordinates (column, row) of positions ``xy [N, 2]``
-    (metres) on ``grid`` (x along columns, y along rows)."""
-    return grid.cell_coordinates(xy)
 
 
 # Besides the gathered features, each point's MLP sees where the point is: its offset from
@@ -115,7 +105,7 @@ class PointHead(nn.Module):
         init_prediction_layers(self.cls.output, self.reg.output)
 
     def forward(self, features: torch.Tensor, inputs: HeadInputs) -> PointOutput:
-        coords = grid_coordinates(inputs.points[:, :2].float(), inputs.grid)
+        coords = inputs.grid.cell_coordinates(inputs.points[:, :2].float())  # (column, row), cell units
         gathered = pillar_ext.bilinear_gather(features, coords, inputs.point_batch, mode="bilinear", check_index=False)
         local = torch.cat([coords - torch.floor(coords) - 0.5, inputs.points[:, 2:3].float()], dim=1)
         gathered = torch.cat([gathered, local.to(gathered.dtype)], dim=1)

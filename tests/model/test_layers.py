@@ -125,23 +125,16 @@ def test_cell_linear_is_the_linear_map_of_the_concatenation(channels_last):
 def test_cell_linear_accumulates_in_place_without_copying_the_sum():
     """After the first product every part adds into the same output (``addmm_``): an
     out-of-place ``addmm`` would first copy the running sum, a canvas-sized copy per part."""
-    from torch.utils._python_dispatch import TorchDispatchMode
+    from ..operators import OperatorLog
 
-    class Ops(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.names = []
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            self.names.append(func.__name__)
-            return func(*args, **(kwargs or {}))
-
+    aten = torch.ops.aten
+    in_place, copies = aten.addmm_.default, {aten.addmm.default, aten.copy_.default, aten.clone.default}
     parts = [torch.randn(2, c, 5, 7).to(memory_format=torch.channels_last).requires_grad_() for c in (3, 4, 2)]
     weight = torch.randn(6, 9, requires_grad=True)
-    with Ops() as ops:
+    with OperatorLog({in_place, *copies}) as log:
         out = cell_linear(parts, weight.split([3, 4, 2], dim=1))
-    assert ops.names.count("addmm_.default") == 2
-    assert not {"addmm.default", "copy_.default", "clone.default"} & set(ops.names), ops.names
+    assert log.found.count(str(in_place)) == 2
+    assert not {str(op) for op in copies} & set(log.found), log.found
     out.sum().backward()  # autograd accepts the in-place sum
     assert all(p.grad is not None for p in parts) and weight.grad is not None
 

@@ -12,7 +12,7 @@ from pillar_od.config import ClassConfig
 from pillar_od.data.frame import TYPE_PEDESTRIAN, TYPE_VEHICLE
 from pillar_od.model.views import Grid
 from pillar_od.task import BoxCoder, ClassTable
-from pillar_od.task.point import assign_point_targets, grid_coordinates
+from pillar_od.task.point import assign_point_targets
 
 from ..operators import READ_BACK, OperatorLog
 from .test_pillar_targets import frames_with
@@ -80,10 +80,10 @@ def test_no_boxes_give_no_foreground():
     assert t.num_positives == 0 and t.reg.shape == (0, 8) and bool((t.cls_weight == 1).all())
 
 
-def test_grid_coordinates_put_a_cell_centre_at_half_cell_units():
+def test_cell_coordinates_put_a_cell_centre_at_half_cell_units():
     grid = Grid(origin=(-4.0, -2.0), cell=(2.0, 1.0), shape=(4, 4))
     xy = torch.tensor([[-3.0, -1.5], [3.0, 1.5], [-4.0, -2.0]])
-    torch.testing.assert_close(grid_coordinates(xy, grid), torch.tensor([[0.5, 0.5], [3.5, 3.5], [0.0, 0.0]]))
+    torch.testing.assert_close(grid.cell_coordinates(xy), torch.tensor([[0.5, 0.5], [3.5, 3.5], [0.0, 0.0]]))
 
 
 def test_targets_of_several_frames_read_back_only_the_positive_count():
