@@ -1,43 +1,45 @@
 // scatter_max on CUDA: per-segment, per-channel maximum with the winning row;
 // scatter_max_values: the same maximum without the row (inference).
 //
-// float16 / bfloat16 / float32, one atomic pass. Each (row i, channel c) forms the 64-bit key
-//     order_key(src[i, c]) << 32 | (0xFFFFFFFF - i)
+// float16 / bfloat16 / float32: rows sorted by segment, then reduced without atomics on the
+// output. Each (row i, channel c) is compared by the key
+//     (order_key(src[i, c]), lowest i first)
 // where order_key maps floats to unsigned integers in the same order (NaN above +inf,
-// -0 made +0). The largest key of a segment holds the maximum, and among equal values the
-// lowest row: one atomicMax per element gives the value and a deterministic argmax. Keys
-// live in the argmax buffer itself; a finalize pass decodes them in place.
-//   1. occupied[s] = 1 for every segment with a valid row (reads index only)
-//   2. argmax = 0 (the key below every real key) where occupied, -1 elsewhere; out = 0
-//      where empty: the outputs are written here once, except the occupied entries
-//   3. atomicMax of every key into argmax[index[i], c]
-//   4. occupied entries only: decode out and argmax from the key
-// Traffic is close to the floor: src read once, out and argmax written once, plus the
-// keys of occupied segments (few, and L2-resident).
+// -0 made +0): the largest key of a segment holds the maximum and, among equal values, the
+// lowest row, whatever order the rows are visited in. So the result is deterministic.
+//   1. counts[s]: valid rows per segment (one atomicAdd per row, into [segments] int64)
+//   2. ends = inclusive cumsum of counts (segment s owns sorted slots [ends[s-1], ends[s]))
+//   3. every valid row takes a slot of its segment (an atomic decrement of its count):
+//      sorted_row[slot] = i, sorted_seg[slot] = s. The order within a segment is arbitrary.
+//   4. out = 0 and argmax = -1 everywhere (dense fills, the only full-canvas traffic)
+//   5. the sorted slots are cut into chunks of kChunk rows, one thread group each, one
+//      thread per vector of channels. A group keeps the running key of its current segment
+//      and writes it out when the segment changes: straight into out / argmax when the
+//      segment lies inside the chunk, else by a 64-bit atomicMax of
+//      order_key << 32 | (0xFFFFFFFF - row) into spill[the chunk where the segment starts].
+//   6. one group per chunk decodes the spill of the segment that starts in it and runs on
+//      past its end.
+// Every chunk holds kChunk rows, so a pillar of a thousand points costs no more than a
+// thousand pillars of one (the work is balanced by rows, not segments). Before (until
+// 2026-12-24) an 8-byte key was written and decoded at every canvas cell and channel:
+// four times the bytes of a bf16 canvas, nearly all of them for empty cells.
 //
 // float64, two passes: atomicMax of the 64-bit order key into out (viewed as integers,
 // zero-initialised), then rows equal to the maximum take atomicMin of their row into argmax
-// (initialised to -1, the largest unsigned value), then out is decoded.
+// (initialised to -1, the largest unsigned value), then out is decoded. (A 64-bit key leaves
+// no room for the row; float64 is for gradcheck and tests, not speed.) scatter_max_values
+// of float64 runs it and drops the argmax.
 //
 // Rows with a negative index, or an index >= num_segments, are skipped: the kernels never
 // write out of bounds (the Python wrapper reports such indices before launching).
 //
 // Backward: a gather, grad_src[i, c] = argmax[s, c] == i ? grad_out[s, c] : 0 with
 // s = index[i]; no atomics, no zero-fill, deterministic.
-//
-// scatter_max_values, every dtype: out itself is the accumulator, so there is no key buffer
-// and no decode pass (those are most of scatter_max's traffic over a canvas: 8-byte keys
-// written and read at every cell and channel).
-//   1. occupied[s] as above
-//   2. out = -inf where occupied (every value, NaN included, beats or ties it), 0 elsewhere
-//   3. every element raises its entry by a compare-and-swap loop on the element's own 16,
-//      32 or 64 bits, only while it beats what the entry holds (NaN beats numbers, -0 is
-//      stored as +0, as scatter_max's keys do). 16-bit atomicCAS needs sm_70.
-// The values equal scatter_max's on CUDA (a NaN's payload aside).
 
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/core/Tensor.h>
+#include <ATen/ops/cumsum.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/full.h>
 #include <ATen/ops/zeros.h>
@@ -47,7 +49,7 @@
 #include <torch/library.h>
 
 #include <cstdint>
-#include <cstring>
+#include <type_traits>
 
 #include "../scatter_max_args.h"
 #include "launch.cuh"
@@ -58,7 +60,6 @@ namespace {
 using u32 = uint32_t;
 using u64 = unsigned long long;  // the type CUDA's 64-bit atomics take
 
-constexpr u64 kEmpty = ~u64(0);  // -1 as int64: argmax of an empty segment
 constexpr u32 kRowTagMax = 0xFFFFFFFFu;
 
 // Order-preserving maps from floats to unsigned integers: a < b  <=>  key(a) < key(b) for
@@ -87,58 +88,146 @@ __device__ __forceinline__ double from_order_key(u64 k) {
   return __longlong_as_double(static_cast<long long>((k >> 63) ? (k & ~(u64(1) << 63)) : ~k));
 }
 
+// Rows of one chunk of the sorted slots (step 5): small enough that the chunks outnumber
+// the GPU's thread groups several times over at Waymo scale (154k points: ~9.6k chunks),
+// large enough that a crowded segment spills once per chunk rather than once per row.
+constexpr int64_t kChunk = 16;
+
+// Steps 1 and 3 of the sorted path: count the valid rows of every segment, then hand each
+// row a slot of its segment by counting back down (ends[s] - old count: the slots
+// ends[s] - counts[s] ... ends[s] - 1, in whatever order the rows arrive).
 template <typename index_t>
-__global__ void mark_occupied_kernel(const index_t* __restrict__ index, int64_t rows,
-                                     int64_t segments, uint8_t* __restrict__ occupied) {
+__global__ void count_rows_kernel(const index_t* __restrict__ index, int64_t rows, int64_t segments,
+                                  u64* __restrict__ counts) {
   for (int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; i < rows;
        i += static_cast<int64_t>(gridDim.x) * blockDim.x) {
     const int64_t s = index[i];
-    if (s >= 0 && s < segments) occupied[s] = 1;  // racing writers all store 1
+    if (s >= 0 && s < segments) atomicAdd(counts + s, u64(1));
   }
 }
 
-template <typename scalar_t>
-__global__ void init_keys_kernel(const uint8_t* __restrict__ occupied, int64_t segments,
-                                 int64_t channels, u64* __restrict__ keys,
-                                 scalar_t* __restrict__ out) {
-  for (int64_t s = first_row(); s < segments; s += row_stride()) {
-    const bool filled = occupied[s];
-    const int64_t base = s * channels;
-    for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) {
-      keys[base + c] = filled ? u64(0) : kEmpty;
-      if (!filled) out[base + c] = scalar_t(0);
-    }
-  }
-}
-
-template <typename scalar_t, typename index_t>
-__global__ void max_keys_kernel(const scalar_t* __restrict__ src, const index_t* __restrict__ index,
-                                int64_t rows, int64_t channels, int64_t segments,
-                                u64* __restrict__ keys) {
-  for (int64_t i = first_row(); i < rows; i += row_stride()) {
+template <typename index_t>
+__global__ void sort_rows_kernel(const index_t* __restrict__ index, int64_t rows, int64_t segments,
+                                 const int64_t* __restrict__ ends, u64* __restrict__ counts,
+                                 int64_t* __restrict__ sorted_row,
+                                 int64_t* __restrict__ sorted_seg) {
+  for (int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; i < rows;
+       i += static_cast<int64_t>(gridDim.x) * blockDim.x) {
     const int64_t s = index[i];
     if (s < 0 || s >= segments) continue;
-    const u64 tag = kRowTagMax - static_cast<u32>(i);
-    const scalar_t* row = src + i * channels;
-    u64* dst = keys + s * channels;
-    for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) {
-      const u64 key = (static_cast<u64>(order_key(static_cast<float>(row[c]))) << 32) | tag;
-      atomicMax(dst + c, key);
+    const int64_t slot = ends[s] - static_cast<int64_t>(atomicAdd(counts + s, ~u64(0)));  // -1
+    sorted_row[slot] = i;
+    sorted_seg[slot] = s;
+  }
+}
+
+// VEC consecutive scalars moved as one aligned load or store.
+template <typename T, int VEC>
+struct alignas(sizeof(T) * VEC) Pack {
+  T v[VEC];
+};
+
+// The first sorted slot of segment s (its end is ends[s]).
+__device__ __forceinline__ int64_t segment_begin(const int64_t* ends, int64_t s) {
+  return s == 0 ? 0 : ends[s - 1];
+}
+
+// Step 5. One thread group per chunk, one thread per VEC channels; argmax null for
+// scatter_max_values (then spill keys carry no row).
+template <typename scalar_t, int VEC>
+__global__ void chunk_max_kernel(const scalar_t* __restrict__ src,
+                                 const int64_t* __restrict__ sorted_row,
+                                 const int64_t* __restrict__ sorted_seg,
+                                 const int64_t* __restrict__ ends, int64_t segments,
+                                 int64_t channels, int64_t chunks, u64* __restrict__ spill,
+                                 scalar_t* __restrict__ out, int64_t* __restrict__ argmax) {
+  const int64_t total = ends[segments - 1];  // valid rows
+  const int64_t vectors = channels / VEC;
+  for (int64_t chunk = first_row(); chunk < chunks; chunk += row_stride()) {
+    const int64_t begin = chunk * kChunk;
+    if (begin >= total) break;  // later chunks of this thread begin later still
+    const int64_t limit = begin + kChunk;
+    const int64_t stop = limit < total ? limit : total;
+    for (int64_t g = threadIdx.x; g < vectors; g += blockDim.x) {
+      const int64_t c0 = g * VEC;
+      u32 key[VEC];
+      int64_t row[VEC];
+      int64_t current = sorted_seg[begin];
+      // Writes the running maximum of segment `current` (the whole segment when it lies in
+      // this chunk, else this chunk's part of it, merged by atomicMax), then resets it.
+      auto flush = [&]() {
+        const int64_t first = segment_begin(ends, current);
+        const int64_t at = current * channels + c0;
+        if (first >= begin && ends[current] <= limit) {
+          Pack<scalar_t, VEC> values;
+#pragma unroll
+          for (int j = 0; j < VEC; ++j) {
+            values.v[j] = static_cast<scalar_t>(from_order_key(key[j]));
+            if (argmax != nullptr) argmax[at + j] = row[j];
+          }
+          *reinterpret_cast<Pack<scalar_t, VEC>*>(out + at) = values;
+        } else {
+          u64* dst = spill + (first / kChunk) * channels + c0;
+#pragma unroll
+          for (int j = 0; j < VEC; ++j) {
+            const u64 tag = argmax != nullptr ? u64(kRowTagMax - static_cast<u32>(row[j])) : 0;
+            atomicMax(dst + j, (static_cast<u64>(key[j]) << 32) | tag);
+          }
+        }
+#pragma unroll
+        for (int j = 0; j < VEC; ++j) {
+          key[j] = 0;  // below every real key
+          row[j] = INT64_MAX;
+        }
+      };
+#pragma unroll
+      for (int j = 0; j < VEC; ++j) {
+        key[j] = 0;
+        row[j] = INT64_MAX;
+      }
+      for (int64_t k = begin; k < stop; ++k) {
+        const int64_t s = sorted_seg[k];
+        const int64_t r = sorted_row[k];
+        if (s != current) {
+          flush();
+          current = s;
+        }
+        const Pack<scalar_t, VEC> values = *reinterpret_cast<const Pack<scalar_t, VEC>*>(
+            src + r * channels + c0);
+#pragma unroll
+        for (int j = 0; j < VEC; ++j) {
+          const u32 kj = order_key(static_cast<float>(values.v[j]));
+          if (kj > key[j] || (kj == key[j] && r < row[j])) {
+            key[j] = kj;
+            row[j] = r;
+          }
+        }
+      }
+      flush();
     }
   }
 }
 
+// Step 6: the segment that starts in a chunk and runs past its end (at most one: the
+// chunk's last) takes its maximum from the chunk's spill.
 template <typename scalar_t>
-__global__ void decode_keys_kernel(const uint8_t* __restrict__ occupied, int64_t segments,
-                                   int64_t channels, u64* __restrict__ keys,
-                                   scalar_t* __restrict__ out) {
-  for (int64_t s = first_row(); s < segments; s += row_stride()) {
-    if (!occupied[s]) continue;
-    const int64_t base = s * channels;
+__global__ void decode_spill_kernel(const int64_t* __restrict__ sorted_seg,
+                                    const int64_t* __restrict__ ends, int64_t segments,
+                                    int64_t channels, int64_t chunks, const u64* __restrict__ spill,
+                                    scalar_t* __restrict__ out, int64_t* __restrict__ argmax) {
+  const int64_t total = ends[segments - 1];
+  for (int64_t chunk = first_row(); chunk < chunks; chunk += row_stride()) {
+    const int64_t begin = chunk * kChunk;
+    if (begin >= total) break;
+    const int64_t limit = begin + kChunk;
+    const int64_t last = (limit < total ? limit : total) - 1;
+    const int64_t s = sorted_seg[last];
+    if (segment_begin(ends, s) < begin || ends[s] <= limit) continue;
     for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) {
-      const u64 key = keys[base + c];
-      out[base + c] = static_cast<scalar_t>(from_order_key(static_cast<u32>(key >> 32)));
-      keys[base + c] = static_cast<u64>(kRowTagMax - static_cast<u32>(key));  // the row
+      const u64 key = spill[chunk * channels + c];
+      out[s * channels + c] = static_cast<scalar_t>(from_order_key(static_cast<u32>(key >> 32)));
+      if (argmax != nullptr)
+        argmax[s * channels + c] = static_cast<int64_t>(kRowTagMax - static_cast<u32>(key));
     }
   }
 }
@@ -198,83 +287,8 @@ __global__ void scatter_max_backward_kernel(const scalar_t* __restrict__ grad_ou
   }
 }
 
-// The unsigned type CUDA's atomicCAS takes for a scalar of each dtype, and the moves
-// between a scalar and its bits.
-template <typename scalar_t>
-struct Bits;
-template <>
-struct Bits<double> {
-  using type = unsigned long long;
-};
-template <>
-struct Bits<float> {
-  using type = unsigned int;
-};
-template <>
-struct Bits<c10::Half> {
-  using type = unsigned short;
-};
-template <>
-struct Bits<c10::BFloat16> {
-  using type = unsigned short;
-};
-
-template <typename scalar_t>
-__device__ __forceinline__ typename Bits<scalar_t>::type to_bits(scalar_t v) {
-  typename Bits<scalar_t>::type b;
-  memcpy(&b, &v, sizeof(b));
-  return b;
-}
-
-template <typename scalar_t>
-__device__ __forceinline__ scalar_t from_bits(typename Bits<scalar_t>::type b) {
-  scalar_t v;
-  memcpy(&v, &b, sizeof(b));
-  return v;
-}
-
-// v replaces best: strictly greater, or the first NaN (nothing replaces a NaN).
-template <typename T>
-__device__ __forceinline__ bool beats(T v, T best) {
-  return v > best || (v != v && best == best);
-}
-
-template <typename scalar_t>
-__global__ void init_values_kernel(const uint8_t* __restrict__ occupied, int64_t segments,
-                                   int64_t channels, scalar_t* __restrict__ out) {
-  const scalar_t lowest = static_cast<scalar_t>(__int_as_float(0xff800000));  // -inf
-  for (int64_t s = first_row(); s < segments; s += row_stride()) {
-    const scalar_t start = occupied[s] ? lowest : scalar_t(0);
-    for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) out[s * channels + c] = start;
-  }
-}
-
-template <typename scalar_t, typename index_t>
-__global__ void max_values_cas_kernel(const scalar_t* __restrict__ src,
-                                      const index_t* __restrict__ index, int64_t rows,
-                                      int64_t channels, int64_t segments, scalar_t* out) {
-  using bits_t = typename Bits<scalar_t>::type;
-  using acc_t = at::opmath_type<scalar_t>;
-  for (int64_t i = first_row(); i < rows; i += row_stride()) {
-    const int64_t s = index[i];
-    if (s < 0 || s >= segments) continue;
-    const scalar_t* row = src + i * channels;
-    bits_t* dst = reinterpret_cast<bits_t*>(out + s * channels);
-    for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) {
-      const acc_t v = static_cast<acc_t>(row[c]);
-      const bits_t want = to_bits(v == acc_t(0) ? scalar_t(0) : row[c]);  // -0 -> +0
-      bits_t seen = dst[c];  // may be stale: the CAS below returns the current bits
-      while (beats(v, static_cast<acc_t>(from_bits<scalar_t>(seen)))) {
-        const bits_t before = atomicCAS(dst + c, seen, want);
-        if (before == seen) break;
-        seen = before;
-      }
-    }
-  }
-}
-
-// The dtypes of the one-pass path (a 32-bit order key fits beside the row).
-#define ONE_PASS_TYPES(...)                    \
+// The dtypes of the sorted path (a 32-bit order key fits beside a 32-bit row tag).
+#define SORTED_TYPES(...)                      \
   AT_DISPATCH_CASE(at::kHalf, __VA_ARGS__)     \
   AT_DISPATCH_CASE(at::kBFloat16, __VA_ARGS__) \
   AT_DISPATCH_CASE(at::kFloat, __VA_ARGS__)
@@ -284,114 +298,135 @@ dim3 flat_blocks(int64_t count, int threads) {
       std::max<int64_t>(1, std::min<int64_t>((count + threads - 1) / threads, int64_t(1) << 20))));
 }
 
-// occupied [segments] uint8: 1 for every segment with a valid row (both one-pass forwards'
-// step 1).
-template <typename index_t>
-at::Tensor occupied_segments(const index_t* index, int64_t rows, int64_t segments,
-                             const at::TensorOptions& options, cudaStream_t stream) {
-  at::Tensor occupied = at::zeros({segments}, options.dtype(at::kByte));
-  if (rows > 0) {
-    mark_occupied_kernel<index_t><<<flat_blocks(rows, 256), 256, 0, stream>>>(
-        index, rows, segments, occupied.data_ptr<uint8_t>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+// The widest vector (at most 16 bytes) that divides the channels and that src's first row
+// is aligned to; out, a fresh allocation, is aligned to anything.
+template <typename scalar_t>
+int vector_width(const scalar_t* src, int64_t channels) {
+  int vec = 16 / static_cast<int>(sizeof(scalar_t));
+  while (vec > 1 &&
+         (channels % vec != 0 || reinterpret_cast<uintptr_t>(src) % (vec * sizeof(scalar_t)) != 0))
+    vec /= 2;
+  return vec;
+}
+
+// Steps 1-3 and 5-6 of the sorted path (the caller has filled out with 0 and argmax, when
+// given, with -1). src contiguous [rows, channels], rows >= 1, segments >= 1.
+template <typename scalar_t, typename index_t>
+void sorted_segment_max(const scalar_t* src, const index_t* index, int64_t rows, int64_t channels,
+                        int64_t segments, const at::TensorOptions& options, scalar_t* out,
+                        int64_t* argmax, cudaStream_t stream) {
+  const at::TensorOptions as_long = options.dtype(at::kLong);
+  at::Tensor counts = at::zeros({segments}, as_long);
+  u64* counts_p = reinterpret_cast<u64*>(counts.data_ptr<int64_t>());
+  count_rows_kernel<index_t>
+      <<<flat_blocks(rows, 256), 256, 0, stream>>>(index, rows, segments, counts_p);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const at::Tensor ends = at::cumsum(counts, 0);
+  at::Tensor sorted_row = at::empty({rows}, as_long);
+  at::Tensor sorted_seg = at::empty({rows}, as_long);
+  const int64_t* ends_p = ends.data_ptr<int64_t>();
+  sort_rows_kernel<index_t><<<flat_blocks(rows, 256), 256, 0, stream>>>(
+      index, rows, segments, ends_p, counts_p, sorted_row.data_ptr<int64_t>(),
+      sorted_seg.data_ptr<int64_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+
+  const int64_t chunks = (rows + kChunk - 1) / kChunk;  // the valid rows need no more
+  at::Tensor spill = at::zeros({chunks, channels}, as_long);
+  u64* spill_p = reinterpret_cast<u64*>(spill.data_ptr<int64_t>());
+  const int vec = vector_width(src, channels);
+  const RowLaunch by_chunk = row_launch(chunks, channels / vec);
+  auto launch = [&](auto width) {
+    constexpr int VEC = decltype(width)::value;
+    chunk_max_kernel<scalar_t, VEC><<<by_chunk.grid, by_chunk.block, 0, stream>>>(
+        src, sorted_row.data_ptr<int64_t>(), sorted_seg.data_ptr<int64_t>(), ends_p, segments,
+        channels, chunks, spill_p, out, argmax);
+  };
+  switch (vec) {
+    case 8:
+      launch(std::integral_constant<int, 8>{});
+      break;
+    case 4:
+      launch(std::integral_constant<int, 4>{});
+      break;
+    case 2:
+      launch(std::integral_constant<int, 2>{});
+      break;
+    default:
+      launch(std::integral_constant<int, 1>{});
+      break;
   }
-  return occupied;
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const RowLaunch by_chunk_channel = row_launch(chunks, channels);
+  decode_spill_kernel<scalar_t><<<by_chunk_channel.grid, by_chunk_channel.block, 0, stream>>>(
+      sorted_seg.data_ptr<int64_t>(), ends_p, segments, channels, chunks, spill_p, out, argmax);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// float64 (two passes over atomics; see the top of the file). out zero-filled, argmax -1.
+template <typename index_t>
+void f64_segment_max(const double* src, const index_t* index, int64_t rows, int64_t channels,
+                     int64_t segments, double* out, int64_t* argmax, cudaStream_t stream) {
+  u64* best = reinterpret_cast<u64*>(out);
+  const RowLaunch by_row = row_launch(rows, channels);
+  max_values_f64_kernel<index_t>
+      <<<by_row.grid, by_row.block, 0, stream>>>(src, index, rows, channels, segments, best);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  lowest_winner_f64_kernel<index_t><<<by_row.grid, by_row.block, 0, stream>>>(
+      src, index, rows, channels, segments, best, reinterpret_cast<u64*>(argmax));
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  decode_f64_kernel<<<flat_blocks(segments * channels, 256), 256, 0, stream>>>(segments * channels,
+                                                                               best);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// Both forwards. with_argmax false: scatter_max_values (argmax undefined on return, except
+// for float64, which computes one anyway).
+std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& src, const at::Tensor& index,
+                                                    int64_t num_segments, bool with_argmax) {
+  const int64_t rows = src.size(0);
+  const int64_t channels = src.size(1);
+  const bool f64 = src.scalar_type() == at::kDouble;
+  c10::cuda::CUDAGuard guard(src.device());
+  at::Tensor out = at::zeros({num_segments, channels}, src.options());
+  at::Tensor argmax;
+  if (with_argmax || f64)
+    argmax = at::full({num_segments, channels}, -1, src.options().dtype(at::kLong));
+  if (rows == 0 || num_segments * channels == 0) return {out, argmax};
+
+  const at::Tensor src_c = src.contiguous();
+  const at::Tensor idx = index.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  int64_t* argmax_p = argmax.defined() ? argmax.data_ptr<int64_t>() : nullptr;
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_cuda_index", [&] {
+    const index_t* idx_p = idx.data_ptr<index_t>();
+    if (f64) {
+      f64_segment_max<index_t>(src_c.data_ptr<double>(), idx_p, rows, channels, num_segments,
+                               out.data_ptr<double>(), argmax_p, stream);
+      return;
+    }
+    AT_DISPATCH_SWITCH(src.scalar_type(), "scatter_max_cuda", SORTED_TYPES([&] {
+                         sorted_segment_max<scalar_t, index_t>(
+                             src_c.data_ptr<scalar_t>(), idx_p, rows, channels, num_segments,
+                             src.options(), out.data_ptr<scalar_t>(), argmax_p, stream);
+                       }));
+  });
+  return {out, argmax};
 }
 
 std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const at::Tensor& index,
                                                     int64_t num_segments) {
   check_scatter_max_args(src, index, num_segments, "scatter_max");
-  const int64_t rows = src.size(0);
-  const int64_t channels = src.size(1);
-  const bool f64 = src.scalar_type() == at::kDouble;
   TORCH_CHECK(
-      f64 || rows <= int64_t(kRowTagMax),
+      src.scalar_type() == at::kDouble || src.size(0) <= int64_t(kRowTagMax),
       "scatter_max: src may have at most 2^32 - 1 rows on CUDA for 16- and 32-bit floats, got ",
-      rows);
-
-  c10::cuda::CUDAGuard guard(src.device());
-  at::Tensor argmax = f64 ? at::full({num_segments, channels}, -1, src.options().dtype(at::kLong))
-                          : at::empty({num_segments, channels}, src.options().dtype(at::kLong));
-  at::Tensor out = f64 ? at::zeros({num_segments, channels}, src.options())
-                       : at::empty({num_segments, channels}, src.options());
-  const int64_t entries = num_segments * channels;
-  if (entries == 0) return {out, argmax};
-  if (rows == 0 && f64) return {out, argmax};
-
-  const at::Tensor src_c = src.contiguous();
-  const at::Tensor idx = index.contiguous();
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  u64* keys = reinterpret_cast<u64*>(argmax.data_ptr<int64_t>());
-  const RowLaunch by_row = row_launch(rows, channels);
-  const RowLaunch by_segment = row_launch(num_segments, channels);
-
-  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_cuda_index", [&] {
-    const index_t* idx_p = idx.data_ptr<index_t>();
-    if (f64) {
-      u64* best = reinterpret_cast<u64*>(out.data_ptr<double>());
-      const double* src_p = src_c.data_ptr<double>();
-      max_values_f64_kernel<index_t><<<by_row.grid, by_row.block, 0, stream>>>(
-          src_p, idx_p, rows, channels, num_segments, best);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      lowest_winner_f64_kernel<index_t><<<by_row.grid, by_row.block, 0, stream>>>(
-          src_p, idx_p, rows, channels, num_segments, best, keys);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      decode_f64_kernel<<<flat_blocks(entries, 256), 256, 0, stream>>>(entries, best);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      return;
-    }
-    const at::Tensor occupied = occupied_segments(idx_p, rows, num_segments, src.options(), stream);
-    const uint8_t* occ_p = occupied.data_ptr<uint8_t>();
-    // float64 took the two-pass path above.
-    AT_DISPATCH_SWITCH(
-        src.scalar_type(), "scatter_max_cuda", ONE_PASS_TYPES([&] {
-          scalar_t* out_p = out.data_ptr<scalar_t>();
-          init_keys_kernel<scalar_t><<<by_segment.grid, by_segment.block, 0, stream>>>(
-              occ_p, num_segments, channels, keys, out_p);
-          C10_CUDA_KERNEL_LAUNCH_CHECK();
-          if (rows == 0) return;
-          max_keys_kernel<scalar_t, index_t><<<by_row.grid, by_row.block, 0, stream>>>(
-              src_c.data_ptr<scalar_t>(), idx_p, rows, channels, num_segments, keys);
-          C10_CUDA_KERNEL_LAUNCH_CHECK();
-          decode_keys_kernel<scalar_t><<<by_segment.grid, by_segment.block, 0, stream>>>(
-              occ_p, num_segments, channels, keys, out_p);
-          C10_CUDA_KERNEL_LAUNCH_CHECK();
-        }));
-  });
-  return {out, argmax};
+      src.size(0));
+  return segment_max_cuda(src, index, num_segments, /*with_argmax=*/true);
 }
 
 at::Tensor scatter_max_values_cuda(const at::Tensor& src, const at::Tensor& index,
                                    int64_t num_segments) {
   check_scatter_max_args(src, index, num_segments, "scatter_max_values");
-  const int64_t rows = src.size(0);
-  const int64_t channels = src.size(1);
-  c10::cuda::CUDAGuard guard(src.device());
-  at::Tensor out = at::empty({num_segments, channels}, src.options());
-  if (num_segments * channels == 0) return out;
-
-  const at::Tensor src_c = src.contiguous();
-  const at::Tensor idx = index.contiguous();
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  const RowLaunch by_row = row_launch(rows, channels);
-  const RowLaunch by_segment = row_launch(num_segments, channels);
-  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_values_cuda_index", [&] {
-    const index_t* idx_p = idx.data_ptr<index_t>();
-    const at::Tensor occupied = occupied_segments(idx_p, rows, num_segments, src.options(), stream);
-    const uint8_t* occ_p = occupied.data_ptr<uint8_t>();
-    AT_DISPATCH_FLOATING_TYPES_AND2(
-        at::kHalf, at::kBFloat16, src.scalar_type(), "scatter_max_values_cuda", [&] {
-          scalar_t* out_p = out.data_ptr<scalar_t>();
-          init_values_kernel<scalar_t><<<by_segment.grid, by_segment.block, 0, stream>>>(
-              occ_p, num_segments, channels, out_p);
-          C10_CUDA_KERNEL_LAUNCH_CHECK();
-          if (rows == 0) return;
-          max_values_cas_kernel<scalar_t, index_t><<<by_row.grid, by_row.block, 0, stream>>>(
-              src_c.data_ptr<scalar_t>(), idx_p, rows, channels, num_segments, out_p);
-          C10_CUDA_KERNEL_LAUNCH_CHECK();
-        });
-  });
-  return out;
+  return std::get<0>(segment_max_cuda(src, index, num_segments, /*with_argmax=*/false));
 }
 
 at::Tensor scatter_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor& argmax,

@@ -19,11 +19,11 @@ from .views import Grid
 __all__ = ["CanvasMax", "PointMLP", "gather_from_canvas", "scatter_to_canvas"]
 
 # Devices on which a scatter that needs no gradient keeps no argmax
-# (pillar_ext.scatter_max_values: the same canvas, less memory traffic). Not CUDA: its
-# tests pass there, but in the compiled bf16 frame it saved 0.04 ms of 6.2 (H200,
-# 2026-12-24, docs/benchmarks.md): its compare-and-swap loop is slower than scatter_max's
-# atomicMax. tools/bench_model.py --scatter-values-only sets it.
-VALUES_ONLY_DEVICES: set[str] = {"cpu"}
+# (pillar_ext.scatter_max_values: the same canvas without the 8-byte argmax at every cell
+# and channel). CUDA since its segment-sorted kernel: the compiled bf16 frame took 5.61 ms
+# against 6.03 with scatter_max's atomic keys (H200, one call, 2026-12-24,
+# docs/benchmarks.md). tools/bench_model.py --scatter-values-only overrides it.
+VALUES_ONLY_DEVICES: set[str] = {"cpu", "cuda"}
 
 
 def scatter_to_canvas(

@@ -328,6 +328,53 @@ def test_cuda_matches_cpu_at_scale(dtype):
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32], ids=str)
+@pytest.mark.parametrize("channels", [128, 6, 37])
+@pytest.mark.parametrize("offset", [0, 1], ids=["aligned", "unaligned"])
+def test_cuda_sorted_path_matches_cpu_on_a_canvas(dtype, channels, offset):
+    # The canvas scatter's shape: most segments empty, a few crowded ones spanning hundreds
+    # of the kernel's 16-row chunks (their maxima merge through the spill buffer), segments
+    # that fit inside one chunk, heavy ties, NaN, -inf and signed zeros. channels 128 and 6
+    # take the vector loads (16 and 2-12 bytes), 37 the scalar ones, and a src that starts
+    # one element into its storage the scalar ones at every width.
+    torch.manual_seed(channels + offset)
+    n, segments = 60_000, 512 * 64
+    src = exact_values(n + offset, channels, dtype, levels=3)[offset:]
+    src[torch.rand(n, channels) < 1e-4] = float("nan")
+    src[torch.rand(n, channels) < 1e-4] = float("-inf")
+    src[torch.rand(n, channels) < 1e-3] = -0.0
+    index = torch.randint(0, 600, (n,)) * 53 % segments
+    index[torch.rand(n) < 0.05] = -1
+    index[:9_000] = 17  # 9,000 rows in one segment
+    index[9_000:9_700] = segments - 1  # the last segment, crowded
+    index = index[torch.randperm(n)]
+    cpu = pillar_ext.scatter_max(src, index, segments)
+    cuda = pillar_ext.scatter_max(src.cuda(), index.cuda(), segments)
+    assert_same(cuda, cpu)
+    values = pillar_ext.scatter_max_values(src.cuda(), index.int().cuda(), segments)
+    assert_same_values(values, cpu[0])
+    numbers = ~cuda[0].isnan()
+    assert torch.equal(values[numbers].signbit(), cuda[0][numbers].signbit())
+
+
+@pytest.mark.cuda
+def test_cuda_scatter_max_graph_capture():
+    # The sorted path allocates its counts, slots and spill buffer inside the op: the
+    # capture must take them from the graph's pool, and a replay must redo every step.
+    src = exact_values(5_000, 64, torch.bfloat16).cuda()
+    index = torch.randint(-1, 300, (5_000,)).cuda()
+    index[:2_000] = 5
+    torch.cuda.synchronize()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out, argmax = pillar_ext.scatter_max(src, index, 300, check_index=False)
+    src.copy_(exact_values(5_000, 64, torch.bfloat16).cuda())
+    index.copy_(torch.randint(-1, 300, (5_000,)).cuda())
+    graph.replay()
+    assert_same((out, argmax), pillar_ext.scatter_max(src.cpu(), index.cpu(), 300))
+
+
+@pytest.mark.cuda
 def test_cuda_device_mismatch_is_reported():
     with pytest.raises(ValueError, match="src on cuda"):
         pillar_ext.scatter_max(torch.ones(3, 2, device="cuda"), torch.zeros(3, dtype=torch.long), 2)
@@ -435,7 +482,7 @@ def test_values_only_torch_compile_fullgraph():
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 def test_values_only_cuda_matches_cpu_at_scale(dtype):
-    # Many rows per segment racing on the same entries (the compare-and-swap loop), heavy
+    # Many rows per segment (one crowded segment spans thousands of the kernel's chunks), heavy
     # ties, signed zeros, infinities and some NaN.
     n, c, segments = 300_000, 37, 5_000
     src = exact_values(n, c, dtype, levels=3)
