@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import json
 
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from pillar_od.model.layers import cell_linear
+
 from .tools import FAST_RUN, load_tool
 
 bench = load_tool("bench_model")
@@ -93,3 +98,15 @@ def test_inductor_options_are_parsed_and_checked(capsys):
         else:
             raise AssertionError(f"--inductor {bad} was accepted")
         assert message in capsys.readouterr().err
+
+
+def test_flops_of_the_split_linear_layer_are_counted():
+    # cell_linear sums its parts' products in place (addmm_), which torch's counter does not
+    # know; bench_model registers it, so the split layer counts as the linear layer it is.
+    parts = [torch.randn(1, c, 4, 5) for c in (3, 6, 2)]
+    weights = [torch.randn(7, p.shape[1]) for p in parts]
+    with FlopCounterMode(display=False) as split:
+        cell_linear(parts, weights)
+    with FlopCounterMode(display=False) as whole:
+        torch.cat(parts, 1).permute(0, 2, 3, 1).reshape(20, 11) @ torch.cat(weights, 1).t()
+    assert split.get_total_flops() == whole.get_total_flops() == 2 * 20 * 11 * 7

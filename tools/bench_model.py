@@ -39,7 +39,7 @@ from datetime import date
 
 import torch
 import yaml
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, addmm_flop, flop_registry, register_flop_formula
 
 import pillar_ext
 from pillar_od.config import load_config
@@ -53,6 +53,15 @@ from pillar_od.profiling import StageTimer, median_ms, profile_to_file, sync
 from pillar_od.task import build_task
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+
+# torch's FLOP counter knows addmm but not its in-place form, which the view CNNs' split
+# linear layer uses (pillar_od.model.layers.cell_linear): without this the frame's FLOPs,
+# and so its floor, read 3% low (1,032 against 1,066 GFLOP on 2026-12-24).
+if torch.ops.aten.addmm_ not in flop_registry:
+
+    @register_flop_formula(torch.ops.aten.addmm_)
+    def _addmm_inplace_flop(self_shape, a_shape, b_shape, out_shape=None, **kwargs) -> int:
+        return addmm_flop(self_shape, a_shape, b_shape)
 
 
 def peak_memory_mb(device: torch.device, fn) -> float | None:

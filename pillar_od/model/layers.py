@@ -105,9 +105,10 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
         if out is None:
             out = cells @ weight.t()
         else:
-            # In place: torch.addmm(out, ...) copies ``out`` into a new result first, a
-            # canvas-sized copy for every part after the first (the H200 frame's profile has
-            # four a frame). The products' backward needs their inputs only, so autograd lets
+            # In place: an eager torch.addmm(out, ...) copies ``out`` into a new result first,
+            # a canvas-sized copy for every part after the first. (The compiled frame's four
+            # canvas-sized copies are not these: they stayed when this became in place, H200
+            # 2026-12-24.) The products' backward needs their inputs only, so autograd lets
             # the sum overwrite them. Autocast casts the first product's operands but no
             # in-place op's, so these take the sum's dtype here.
             out.addmm_(cells.to(out.dtype), weight.t().to(out.dtype))
