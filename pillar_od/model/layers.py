@@ -86,7 +86,8 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
     that concatenation. ``parts[k]``: ``[B, C_k, H, W]``; ``weights[k]``: ``[K, C_k]``.
 
     Matrix products over the cells (``mm``, then ``addmm_`` accumulating into the same
-    output in place), not 1 x 1 convolutions: cuDNN convolutions use TF32 in float32 by default,
+    output in place; under torch.compile one operator, ``pillar_od::cell_linear_sum``, that
+    does the same), not 1 x 1 convolutions: cuDNN convolutions use TF32 in float32 by default,
     matrix products do not, so float32 keeps the precision of a linear layer. For
     channels-last parts the cells are a view (no copy), and so is the channels-last output.
 
@@ -99,21 +100,68 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
     if not parts or len(parts) != len(weights):
         raise ValueError(f"cell_linear: {len(parts)} parts and {len(weights)} weights; expected as many, at least one")
     b, _, h, w = parts[0].shape
-    out: torch.Tensor | None = None
-    for part, weight in zip(parts, weights):
-        cells = part.permute(0, 2, 3, 1).reshape(b * h * w, part.shape[1])
-        if out is None:
-            out = cells @ weight.t()
-        else:
-            # In place: an eager torch.addmm(out, ...) copies ``out`` into a new result first,
-            # a canvas-sized copy for every part after the first. (The compiled frame's four
-            # canvas-sized copies are not these: they stayed when this became in place, H200
-            # 2026-12-24.) The products' backward needs their inputs only, so autograd lets
-            # the sum overwrite them. Autocast casts the first product's operands but no
-            # in-place op's, so these take the sum's dtype here.
-            out.addmm_(cells.to(out.dtype), weight.t().to(out.dtype))
-    assert out is not None
+    cells = [part.permute(0, 2, 3, 1).reshape(b * h * w, part.shape[1]) for part in parts]
+    if len(cells) > 1 and torch.compiler.is_compiling():
+        # Inductor would turn the in-place sum below into out-of-place addmm's, each
+        # copying the running sum first: the compiled frame's four canvas-sized copies
+        # (memcpy128, 0.135 ms a bf16 frame on an H200, 2026-12-24). The op keeps the sum
+        # out of its reach. Autocast does not look into the op: its operands get the
+        # dtype the products would have had.
+        dtype = _product_dtype(cells[0], weights[0])
+        out = _cell_linear_sum([c.to(dtype) for c in cells], [wt.to(dtype) for wt in weights])
+    else:
+        out = _sum_of_products(cells, weights)
     return out.reshape(b, h, w, -1).permute(0, 3, 1, 2)
+
+
+def _sum_of_products(cells: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``sum_k cells[k] @ weights[k].t()``: ``[N, K]`` from ``cells[k] [N, C_k]`` and
+    ``weights[k] [K, C_k]``, summed in place into the first product."""
+    out = cells[0] @ weights[0].t()
+    for part, weight in zip(cells[1:], weights[1:]):
+        # In place: torch.addmm(out, ...) would copy ``out`` into a new result first, a
+        # canvas-sized copy for every part after the first. The products' backward needs
+        # their inputs only, so autograd lets the sum overwrite them. Autocast casts the
+        # first product's operands but no in-place op's, so these take the sum's dtype.
+        out.addmm_(part.to(out.dtype), weight.t().to(out.dtype))
+    return out
+
+
+def _product_dtype(cells: torch.Tensor, weight: torch.Tensor) -> torch.dtype:
+    """The dtype of ``cells @ weight.t()`` here: autocast's for the device if it is on,
+    else the operands' promoted dtype."""
+    device = cells.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.get_autocast_dtype(device)
+    return torch.promote_types(cells.dtype, weight.dtype)
+
+
+@torch.library.custom_op("pillar_od::cell_linear_sum", mutates_args=())
+def _cell_linear_sum(cells: list[torch.Tensor], weights: list[torch.Tensor]) -> torch.Tensor:
+    """:func:`_sum_of_products` as one operator (operands of one dtype), for compiled graphs."""
+    return _sum_of_products(cells, weights)
+
+
+@_cell_linear_sum.register_fake
+def _(cells: list[torch.Tensor], weights: list[torch.Tensor]) -> torch.Tensor:
+    return cells[0].new_empty((cells[0].shape[0], weights[0].shape[0]))
+
+
+def _cell_linear_sum_setup(ctx, inputs, output) -> None:
+    cells, weights = inputs
+    ctx.save_for_backward(*cells, *weights)
+    ctx.parts = len(cells)
+
+
+def _cell_linear_sum_backward(ctx, grad: torch.Tensor):
+    saved = ctx.saved_tensors
+    cells, weights = saved[: ctx.parts], saved[ctx.parts :]
+    grad_cells = [grad @ weight for weight in weights]
+    grad_weights = [grad.t() @ part for part in cells]
+    return grad_cells, grad_weights
+
+
+_cell_linear_sum.register_autograd(_cell_linear_sum_backward, setup_context=_cell_linear_sum_setup)
 
 
 def patch_upsample(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:

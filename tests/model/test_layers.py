@@ -139,6 +139,66 @@ def test_cell_linear_accumulates_in_place_without_copying_the_sum():
     assert all(p.grad is not None for p in parts) and weight.grad is not None
 
 
+def test_compiled_cell_linear_keeps_the_sum_out_of_inductors_hands():
+    """Compiled, the sum is one opaque operator (``pillar_od::cell_linear_sum``): Inductor
+    would lower the in-place ``addmm_`` to out-of-place ``addmm``'s that copy the running sum
+    first (the compiled frame's canvas-sized copies). Its forward and backward equal eager's
+    in float64 with Inductor, the traced graphs hold no ``addmm``, and the parts' gradients
+    keep their channels-last layout. One part needs no sum: a plain product."""
+    from torch._dynamo.backends.common import aot_autograd
+
+    g = torch.Generator().manual_seed(0)
+    parts = [
+        torch.randn(2, c, 5, 7, generator=g, dtype=torch.float64).to(memory_format=torch.channels_last)
+        for c in (3, 4, 2)
+    ]
+    weight = torch.randn(6, 9, generator=g, dtype=torch.float64)
+    upstream = torch.randn(2, 6, 5, 7, generator=g, dtype=torch.float64)
+
+    def layer(xs, w):
+        return torch.relu(cell_linear(xs, w.split([3, 4, 2], dim=1)))
+
+    graphs = []
+
+    def keep(gm, _):
+        graphs.append(gm)
+        return gm.forward
+
+    def run(fn):
+        xs = [p.clone().requires_grad_() for p in parts]
+        w = weight.clone().requires_grad_()
+        out = fn(xs, w)
+        out.backward(upstream)
+        return [out.detach(), w.grad, *[x.grad for x in xs]]
+
+    torch._dynamo.reset()
+    want = run(layer)
+    for got, expected in zip(run(torch.compile(layer, fullgraph=True)), want):
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+        assert got.dim() != 4 or got.is_contiguous(memory_format=torch.channels_last)
+    torch._dynamo.reset()
+    run(torch.compile(layer, backend=aot_autograd(fw_compiler=keep, bw_compiler=keep), fullgraph=True))
+    forward, backward = ({str(n.target) for n in gm.graph.nodes if n.op == "call_function"} for gm in graphs)
+    assert "pillar_od.cell_linear_sum.default" in forward
+    assert not any("addmm" in t for t in forward | backward), forward | backward
+    graphs.clear()
+    torch._dynamo.reset()
+    one = torch.compile(lambda x, w: cell_linear([x], [w]), backend=aot_autograd(fw_compiler=keep), fullgraph=True)
+    one(parts[0], weight[:, :3])
+    assert not any("cell_linear_sum" in str(n.target) for n in graphs[0].graph.nodes)
+
+
+def test_cell_linear_sum_operator_registration():
+    """opcheck: schema, fake kernel (shape and dtype of the sum), autograd registration."""
+    from pillar_od.model.layers import _cell_linear_sum
+
+    g = torch.Generator().manual_seed(1)
+    cells = [torch.randn(10, c, generator=g, dtype=torch.float64, requires_grad=True) for c in (3, 4)]
+    weights = [torch.randn(5, c, generator=g, dtype=torch.float64, requires_grad=True) for c in (3, 4)]
+    torch.library.opcheck(_cell_linear_sum, (cells, weights))
+    assert torch.autograd.gradcheck(lambda *t: _cell_linear_sum(list(t[:2]), list(t[2:])), (*cells, *weights))
+
+
 @pytest.mark.parametrize("part_dtype", [torch.bfloat16, torch.float32])
 def test_cell_linear_under_autocast_sums_in_the_autocast_dtype(part_dtype):
     """Under bf16 autocast (the model's training and inference), with float32 weights (the
