@@ -15,14 +15,19 @@ struct RowLaunch {
   dim3 block;
 };
 
-inline RowLaunch row_launch(int64_t rows, int64_t channels) {
+// tx threads per row (a power of two, at most 256), 256 threads a block.
+inline RowLaunch row_launch_with(int64_t rows, int tx) {
   constexpr int kThreads = 256;
   constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // kernels loop over the rest
-  int tx = 1;
-  while (tx < 32 && tx < channels) tx *= 2;
   const int ty = kThreads / tx;
   const int64_t blocks = std::max<int64_t>(1, std::min<int64_t>((rows + ty - 1) / ty, kMaxBlocks));
   return {dim3(static_cast<unsigned>(blocks)), dim3(tx, ty)};
+}
+
+inline RowLaunch row_launch(int64_t rows, int64_t channels) {
+  int tx = 1;
+  while (tx < 32 && tx < channels) tx *= 2;
+  return row_launch_with(rows, tx);
 }
 
 // First row of this thread and the stride to its next, in 64 bits.

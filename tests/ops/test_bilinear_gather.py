@@ -394,3 +394,44 @@ def test_cuda_kernel_treats_a_missing_frame_as_outside():
     got = torch.ops.pillar_ext.bilinear_gather(grid, coords, torch.tensor([0, 7], device="cuda"), "bilinear")
     assert torch.equal(got[1], torch.zeros(4, device="cuda"))
     torch.testing.assert_close(got[0], grid[0, :, 1, 1])
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("channels", [384, 64, 36])
+def test_cuda_vector_kernels_equal_the_strided_ones(dtype, mode, channels):
+    # A channels-last grid whose channels fill 16-byte vectors takes the vector forward (and,
+    # on sm_90, the float4 atomics of the backward); the same values laid out contiguously,
+    # or one channel into their storage (misaligned), take the one-channel kernels. 36
+    # channels fill no bf16 / fp16 vector: those fall back too. The forward computes each
+    # channel in the same order either way, so it must agree bit for bit; the backward's
+    # sums are in atomic order, so to the precision of the sum.
+    b, h, w, n = 2, 40, 56, 30_000
+    values = make_grid(b, channels + 1, h, w, dtype, "contiguous", "cuda")
+    last = values[:, 1:].contiguous(memory_format=torch.channels_last)
+    plain = last.contiguous()
+    shifted = values.contiguous(memory_format=torch.channels_last)[:, 1:]  # misaligned by one
+    assert torch.equal(shifted, last) and shifted.data_ptr() % 16 != 0
+    coords = spread_coords(n, h, w).float().cuda()
+    frames = torch.randint(0, b, (n,), device="cuda")
+    want = pillar_ext.bilinear_gather(plain, coords, frames, mode)
+    for grid in (last, shifted):
+        got = pillar_ext.bilinear_gather(grid, coords, frames, mode)
+        assert torch.equal(got.view(torch.uint8), want.view(torch.uint8))
+    cpu = pillar_ext.bilinear_gather(last.cpu(), coords.cpu(), frames.cpu(), mode)
+    torch.testing.assert_close(want.cpu(), cpu, **TOLERANCE[dtype])
+
+    upstream = torch.randn(n, channels, device="cuda").to(dtype)
+    grad = {
+        fmt: torch.ops.pillar_ext.bilinear_gather_backward(upstream, coords, frames, [b, channels, h, w], mode, fmt)
+        for fmt in (True, False)
+    }
+    assert grad[True].is_contiguous(memory_format=torch.channels_last) and grad[False].is_contiguous()
+    scale = grad[False].double().abs().max().item()
+    torch.testing.assert_close(
+        grad[True].double(),
+        grad[False].double(),
+        rtol=TOLERANCE[dtype]["rtol"] * 4,
+        atol=TOLERANCE[dtype]["atol"] * 4 * scale,
+    )
