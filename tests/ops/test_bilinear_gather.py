@@ -399,7 +399,7 @@ def test_cuda_kernel_treats_a_missing_frame_as_outside():
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("channels", [384, 64, 36])
+@pytest.mark.parametrize("channels", [384, 128, 36])
 def test_cuda_vector_kernels_equal_the_strided_ones(dtype, mode, channels):
     # A channels-last grid whose channels fill 16-byte vectors takes the vector forward (and,
     # on sm_90, the float4 atomics of the backward); the same values laid out contiguously,
