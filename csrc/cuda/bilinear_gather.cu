@@ -75,12 +75,6 @@ __global__ void gather_kernel(const scalar_t* __restrict__ grid, GridView g,
   }
 }
 
-// VEC consecutive scalars moved as one aligned load or store.
-template <typename T, int VEC>
-struct alignas(sizeof(T) * VEC) Pack {
-  T v[VEC];
-};
-
 // The vector form of gather_kernel: one thread per VEC channels of a point, for a grid
 // whose channels are contiguous (stride_c 1) and whose cells start on VEC boundaries.
 template <typename scalar_t, typename coord_t, typename index_t, int VEC>

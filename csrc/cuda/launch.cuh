@@ -30,6 +30,13 @@ inline RowLaunch row_launch(int64_t rows, int64_t channels) {
   return row_launch_with(rows, tx);
 }
 
+// VEC consecutive scalars moved as one aligned load or store (the
+// vector kernels of scatter_max and bilinear_gather; the caller checks the alignment).
+template <typename T, int VEC>
+struct alignas(sizeof(T) * VEC) Pack {
+  T v[VEC];
+};
+
 // First row of this thread and the stride to its next, in 64 bits.
 __device__ __forceinline__ int64_t first_row() {
   return static_cast<int64_t>(blockIdx.x) * blockDim.y + threadIdx.y;

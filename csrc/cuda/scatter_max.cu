@@ -121,12 +121,6 @@ __global__ void sort_rows_kernel(const index_t* __restrict__ index, int64_t rows
   }
 }
 
-// VEC consecutive scalars moved as one aligned load or store.
-template <typename T, int VEC>
-struct alignas(sizeof(T) * VEC) Pack {
-  T v[VEC];
-};
-
 // The first sorted slot of segment s (its end is ends[s]).
 __device__ __forceinline__ int64_t segment_begin(const int64_t* ends, int64_t s) {
   return s == 0 ? 0 : ends[s - 1];
