@@ -27,6 +27,13 @@ STEPS=${*:-tests bench_ops bench_decoration bench_model}
 status=0
 step() { echo "=== $(date +%T) $*"; }
 want() { [[ " $STEPS " == *" $1 "* ]]; }
+# Record a failed step, and say which one and how: 124 is a step's time limit, 128+N a signal
+# (139: a crash, which a pipe into tee would otherwise leave without a word).
+note_rc() {
+  [ "$1" -eq 0 ] && return
+  echo "=== $(date +%T) the step above exited with status $1"
+  status=1
+}
 
 # A carried tree's pillar_od reads its presets from the configs/ beside it: refuse a tree
 # without one now, before the lease's minutes go to the runs ahead of it.
@@ -79,29 +86,29 @@ if want tests; then
   python3 -c "import shapely" 2>/dev/null || echo "WARNING: no shapely here: the geometry op tests will not collect; carry its wheel in .whl/"
   # shellcheck disable=SC2086
   timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda ${TESTS_PATHS:-tests} 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
 fi
 if want bench_ops; then
   step "op benchmarks"
   # Each row prints as it is measured. The torch peers (the greedy NMS loop) are slow: 50
   # repetitions of every case did not finish in 50 s; the default here is what the H100 table used.
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_ops.py --device cuda ${BENCH_OPS_ARGS:---reps 20 --warmup 3} --json "$OUT/bench_ops.json" 2>&1 | tee "$OUT/bench_ops.txt"
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
 fi
 if want bench_decoration; then
   step "decoration benchmark (fused op against the torch chain, Waymo-scale frame)"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_decoration.py --device cuda --json "$OUT/bench_decoration.json" 2>&1 | tee "$OUT/bench_decoration.txt"
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
 fi
 if want bench_layers; then
   step "layer benchmarks (cuDNN convolutions against their matrix-product forms)"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_layers.py --device cuda --json "$OUT/bench_layers.json" 2>&1 | tee "$OUT/bench_layers.txt"
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
 fi
 if want bench_model && [ -f tools/bench_model.py ]; then
   step "model benchmarks"
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} --json "$OUT/bench_model.json" 2>&1 | tee "$OUT/bench_model.txt"
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
   if [ -n "${BENCH_MODEL_B_ARGS:-}${BENCH_MODEL_B_TREE:-}" ]; then
     # A second run in the same call (an A/B), to bench_model_b.{json,txt}: with these
     # arguments added (BENCH_MODEL_B_ARGS="--scatter-values-only on"), and/or with another
@@ -113,7 +120,7 @@ if want bench_model && [ -f tools/bench_model.py ]; then
     # shellcheck disable=SC2086
     PYTHONPATH=$b_path timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_model.py --device cuda ${BENCH_MODEL_ARGS:-} ${BENCH_MODEL_B_ARGS:-} \
       --json "$OUT/bench_model_b.json" 2>&1 | tee "$OUT/bench_model_b.txt"
-    [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+    note_rc "${PIPESTATUS[0]}"
   fi
 fi
 if want bench_train; then
@@ -135,13 +142,13 @@ if want bench_train; then
   # e.g. "--variant compiled train.compile=true --variant b4 train.batch_size=4".
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args ${BENCH_TRAIN_VARIANTS:-} \
     --profile "$OUT/train_profile.txt" --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
 fi
 if want train; then
   step "synthetic_full training: ${TRAIN_ARGS:=--config configs/synthetic_full.yaml}"
   # shellcheck disable=SC2086
   python3 tools/train.py --out runs/gpu $TRAIN_ARGS 2>&1 | tee "$OUT/train.log" | grep -v "it/s\]$" | tail -80
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
   # What docs/results.md quotes: the table, the metrics, the log and one picture (the
   # checkpoint stays on the machine: it is larger than what a lease sends back).
   mkdir -p "$OUT/run"
@@ -152,7 +159,7 @@ if want headings; then
   step "heading forms: ${HEADING_ARGS:=--config configs/synthetic_full.yaml --max-minutes 2.3}"
   # shellcheck disable=SC2086
   python3 tools/compare_headings.py --out runs/headings $HEADING_ARGS 2>&1 | tee "$OUT/headings.log" | grep -v "it/s\]$" | tail -40
-  [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+  note_rc "${PIPESTATUS[0]}"
   cp runs/headings/summary.json "$OUT/headings.json" 2>/dev/null
 fi
 if want ablate || want ablate_bg; then
@@ -164,7 +171,7 @@ if want ablate || want ablate_bg; then
     step "ablation: ${ABLATE_ARGS:=table6 --seeds 2 --parallel 4}"
     # shellcheck disable=SC2086
     timeout "${ABLATE_TIMEOUT:-420}" python3 tools/ablate.py --out runs/ablations $ABLATE_ARGS 2>&1 | tee "$OUT/ablate.log" | tail -40
-    [ "${PIPESTATUS[0]}" -eq 0 ] || status=1
+    note_rc "${PIPESTATUS[0]}"
   fi
   # One file with every finished run's metrics, and the rendered tables.
   python3 - "$OUT" <<'PY'
