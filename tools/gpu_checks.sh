@@ -16,7 +16,7 @@
 # added, or with that carried tree's pillar_od (an A/B).
 # TESTS_PATHS narrows the CUDA tests (default: tests). Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
-# PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 copies the built one to $OUT.
+# PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 returns the built one, gzipped, in $OUT.
 # Wheels for test-only packages missing on the machine may be carried in .whl/.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -67,7 +67,11 @@ else
     exit 1
   fi
   grep -iE "warning|registers|spill" "$OUT/build.log" | head -20
-  [ "${KEEP_LIB:-0}" = 1 ] && cp pillar_ext/_C*.so "$OUT/"
+  # Compressed: a lease returns files of at most 16 MiB, and the sm_90 library is about that.
+  # Unpack it here with `gunzip -c .../_C*.so.gz > pillar_ext/<that name>`.
+  if [ "${KEEP_LIB:-0}" = 1 ]; then
+    for lib in pillar_ext/_C*.so; do gzip -c "$lib" >"$OUT/$(basename "$lib").gz"; done
+  fi
 fi
 python3 -c "import pillar_ext; print(pillar_ext.compiled_ops_status())" | tee -a "$OUT/gpu.txt"
 
@@ -190,8 +194,8 @@ fi
 step "done (status $status)"
 # A lease returns at most 8 files: past that, everything but the library goes into one archive.
 if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
-  tar czf /tmp/gpu-results.tgz -C "$OUT" --exclude='*.so' . &&
-    find "$OUT" -mindepth 1 ! -name '*.so' -delete && mv /tmp/gpu-results.tgz "$OUT/results.tgz" &&
+  tar czf /tmp/gpu-results.tgz -C "$OUT" --exclude='*.so' --exclude='*.so.gz' . &&
+    find "$OUT" -mindepth 1 ! -name '*.so' ! -name '*.so.gz' -delete && mv /tmp/gpu-results.tgz "$OUT/results.tgz" &&
     echo "more than 8 result files: packed into $OUT/results.tgz"
 fi
 exit $status
