@@ -98,8 +98,15 @@ if _loader.LOADED:
         _, index, _ = inputs
         _, argmax = output
         ctx.save_for_backward(index, argmax)
+        # argmax is an integer output and takes no gradient, but autograd would still hand
+        # the backward a zero tensor for it: an int64 fill of segments x channels, 8 bytes at
+        # every cell and channel of a canvas, for each of a training step's three scatters.
+        # Unmaterialised, it stays None.
+        ctx.set_materialize_grads(False)
 
     def _scatter_max_backward(ctx, grad_out, grad_argmax):
+        if grad_out is None:  # the values took no gradient either
+            return None, None, None
         index, argmax = ctx.saved_tensors
         grad_src = torch.ops.pillar_ext.scatter_max_backward(grad_out, argmax, index)
         return grad_src, None, None

@@ -160,6 +160,34 @@ def test_gradient_goes_to_argmax_only(dtype, device):
     assert torch.equal(leaf.grad.double().sum(0), (grad.double() * filled).sum(0))
 
 
+@needs_compiled
+@pytest.mark.parametrize("device", DEVICES)
+def test_backward_makes_no_gradient_for_argmax(device):
+    # argmax takes no gradient; a zero tensor materialised for it would be an int64 fill of
+    # segments x channels (a whole canvas) in every training step.
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Shapes(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.made = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in out if isinstance(out, (tuple, list)) else [out]:
+                if isinstance(t, torch.Tensor):
+                    self.made.append((str(func), t.dtype, tuple(t.shape)))
+            return out
+
+    leaf = exact_values(30, 4, torch.float32).to(device).requires_grad_()
+    out, _ = pillar_ext.scatter_max(leaf, torch.randint(-1, 500, (30,), device=device), 500)
+    loss = out.sum()
+    with Shapes() as log:
+        loss.backward()
+    assert [m for m in log.made if m[1] == torch.int64] == [], log.made
+    assert any("scatter_max_backward" in m[0] for m in log.made), log.made
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_gradcheck_float64(device):
     # Distinct values: no ties, so the maximum is differentiable at the test point.
