@@ -29,6 +29,7 @@ the cell centres, NMS per class (:mod:`pillar_od.task.decode`).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
@@ -282,6 +283,26 @@ def lifted_boxes(boxes: torch.Tensor, frame: torch.Tensor, keep: torch.Tensor | 
     return lifted
 
 
+@functools.lru_cache(maxsize=8)
+def cached_cell_centers(grid: Grid, device: torch.device) -> torch.Tensor:
+    """:meth:`Grid.cell_centers` (float32 ``[H * W, 2]``), made once per grid and device:
+    the targets and losses of every step use the same (a few small kernels a step
+    otherwise). Read only. Ordinary tensors even when first made under inference mode (an
+    evaluation's loss): a training step may use them after."""
+    with torch.inference_mode(False), torch.no_grad():
+        return grid.cell_centers(device=device)
+
+
+@functools.lru_cache(maxsize=8)
+def cached_lifted_cells(grid: Grid, batch_size: int, device: torch.device) -> torch.Tensor:
+    """``[B * H * W, 3]``: every frame's lifted cell centres (:func:`lifted_points`), made
+    once per grid, batch size and device as :func:`cached_cell_centers`. Read only."""
+    with torch.inference_mode(False), torch.no_grad():
+        centers = cached_cell_centers(grid, device)
+        frame_of_cell = torch.arange(batch_size, device=device).repeat_interleave(centers.shape[0])
+        return lifted_points(centers.repeat(batch_size, 1), frame_of_cell)
+
+
 def _owners(
     cells3: torch.Tensor,
     boxes: torch.Tensor,
@@ -361,9 +382,8 @@ def assign_cell_targets(
     h, w = grid.shape
     hw = h * w
     b_count = batch.batch_size
-    centers = grid.cell_centers(device=device)  # [HW, 2]
-    frame_of_cell = torch.arange(b_count, device=device).repeat_interleave(hw)
-    cells3 = lifted_points(centers.repeat(b_count, 1), frame_of_cell)  # [B * HW, 3]
+    centers = cached_cell_centers(grid, device)  # [HW, 2]
+    cells3 = cached_lifted_cells(grid, b_count, device)  # [B * HW, 3]
     box_class = classes.class_index(batch.labels.to(device))
     learnable = (box_class >= 0) & (batch.num_points.to(device) >= min_box_points)
     ignored = (box_class >= 0) & ~learnable
@@ -447,7 +467,7 @@ class PillarTask(DetectionTask):
         its ground truth, divided by the positive normaliser."""
         hw = output.grid.shape[0] * output.grid.shape[1]
         index = targets.positive_index
-        centers = output.grid.cell_centers(device=prediction.device)[index % hw]
+        centers = cached_cell_centers(output.grid, prediction.device)[index % hw]
         z_top = None if output.z_top is None else output.z_top.reshape(-1)[index]
         with torch.no_grad():
             boxes = self.coder.decode(prediction.detach(), centers, targets.positive_class, z_top)

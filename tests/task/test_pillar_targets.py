@@ -396,3 +396,19 @@ def test_the_cuda_assignment_equals_the_cpu_one(seed, center_region):
     for name in ("cls", "cls_weight", "positive_index", "positive_class", "boxes"):
         assert torch.equal(getattr(cuda, name).cpu(), getattr(cpu, name)), name
     torch.testing.assert_close(cuda.reg.cpu(), cpu.reg)
+
+
+def test_cached_cells_equal_fresh_ones_and_stay_ordinary_tensors_after_inference_mode():
+    from pillar_od.task.pillar import cached_cell_centers, cached_lifted_cells, lifted_points
+
+    grid = Grid(origin=(-3.0, -2.0), cell=(0.5, 0.25), shape=(6, 10))
+    cached_cell_centers.cache_clear()
+    cached_lifted_cells.cache_clear()
+    with torch.inference_mode():  # as an evaluation's loss would make them first
+        centers = cached_cell_centers(grid, torch.device("cpu"))
+        cells3 = cached_lifted_cells(grid, 3, torch.device("cpu"))
+    assert not centers.is_inference() and not cells3.is_inference()
+    torch.testing.assert_close(centers, grid.cell_centers(), rtol=0, atol=0)
+    frame = torch.arange(3).repeat_interleave(60)
+    torch.testing.assert_close(cells3, lifted_points(grid.cell_centers().repeat(3, 1), frame), rtol=0, atol=0)
+    assert cached_lifted_cells(grid, 3, torch.device("cpu")) is cells3  # made once
