@@ -23,3 +23,14 @@ def test_bench_train_on_the_cpu(tmp_path, capsys):
     assert all(r["step_ms"] > 0 and r["frames_per_s"] > 0 for r in rows)
     assert "## synthetic_tiny (1 runs)" in profile.read_text()
     assert "host synchronisations per step" in profile.read_text()
+
+
+def test_bench_train_profiles_only_the_variants_named(tmp_path, capsys):
+    out, profile = tmp_path / "train.json", tmp_path / "profile.txt"
+    args = ["--device", "cpu", "--preset", "synthetic_tiny", "--frames", "2", "--iters", "1", "--warmup", "0"]
+    args += ["--profile", str(profile), "--profile-steps", "1", "--json", str(out), "--profile-variants", "b1"]
+    args += ["--variant", "b1", "train.batch_size=1"]
+    assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 0
+    rows = json.loads(out.read_text())
+    assert ["profile" in r for r in rows] == [False, True]
+    assert "## synthetic_tiny (1 runs)" not in profile.read_text()

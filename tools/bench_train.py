@@ -152,6 +152,13 @@ def main(argv=None) -> int:
     parser.add_argument("--profile", help="append torch.profiler tables here")
     parser.add_argument("--profile-steps", type=int, default=5)
     parser.add_argument("--profile-rows", type=int, default=25)
+    parser.add_argument(
+        "--profile-variants",
+        nargs="+",
+        metavar="NAME",
+        help="profile only these variants ('plain' for the row without overrides); default: every row "
+        "(each profile builds, and compiles, its training state again)",
+    )
     parser.add_argument("--loader", action="store_true", help="also time the preset's DataLoader")
     parser.add_argument("--loader-batches", type=int, default=20)
     parser.add_argument(
@@ -194,6 +201,8 @@ def main(argv=None) -> int:
                 torch.cuda.empty_cache()  # the next variant's peak memory starts from its own state
     if args.profile:
         for preset, variant, r in measured:
+            if args.profile_variants is not None and (variant[0] or "plain") not in args.profile_variants:
+                continue
             r["profile"] = profile_steps(preset, args, device, variant)
             label = f"{preset} [{variant[0]}]" if variant[0] else preset
             print(f"{label}: syncs/step {r['profile']['syncs_per_step']}", flush=True)
