@@ -135,6 +135,8 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
     ("loss", "center_region"): 1.0,
     ("train", "compile_mode"): "default",
     ("train", "compile_point_mlps"): False,
+    # Where the targets are assigned, not what they are: the same either way.
+    ("train", "targets_in_loader"): True,
 }
 
 

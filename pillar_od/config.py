@@ -624,6 +624,13 @@ class TrainConfig:
     # Off by default until measured (docs/benchmarks.md): the choice may differ between
     # runs, so two runs (or a run and its resumed piece) need not agree bit for bit.
     cudnn_benchmark: bool = False
+    # The detection task's targets assigned in the DataLoader's workers, on the CPU, for
+    # the tasks whose targets do not depend on the forward (DetectionTask.
+    # targets_before_forward): the step then launches none of their kernels and has no
+    # host synchronisation for them (the count of positives). Only with data.num_workers
+    # > 0; without workers the step assigns them, on its device. The workers pay for it:
+    # about 12 ms of a core per Waymo-like frame, against about 80-160 ms to generate one.
+    targets_in_loader: bool = True
     seed: int = 0
     log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
     checkpoint_every: int = 1000  # steps between checkpoints (and always at the end)

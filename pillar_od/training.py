@@ -47,7 +47,7 @@ from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, s
 from .config import Config, ConfigError, apply_overrides, config_from_dict, config_to_dict, save_config
 from .configtools import merge_overrides
 from .data.build import build_augmentation, build_dataset
-from .data.frame import collate
+from .data.frame import Batch, collate
 from .data.sampling import EpochSampler, TrainingFrames
 from .devices import autocast, autocast_dtype
 from .distributed import (
@@ -60,7 +60,7 @@ from .distributed import (
 )
 from .ema import ModelEMA, warn_if_too_short
 from .evaluation import EvalResult, evaluate_detector
-from .model import PillarOD
+from .model import PillarOD, output_grid
 from .progress import Progress
 from .schedule import TimeBudget, WarmupCosine
 from .task import DetectionTask, build_task
@@ -143,6 +143,40 @@ def build_split(cfg: Config, split: str) -> Dataset:
         raise ConfigError(f"data.dataset={cfg.data.dataset}, split {split!r}: {exc}") from exc
 
 
+class CollateWithTargets:
+    """A DataLoader ``collate_fn``: :func:`~pillar_od.data.frame.collate`, then the task's
+    targets of the batch on the CPU (``Batch.targets``), in the worker that made it.
+
+    For a task whose targets do not depend on the forward
+    (:meth:`~pillar_od.task.base.DetectionTask.targets_before_forward`); the step then
+    moves them to its device with the batch. Picklable: the workers build the task from
+    the config."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.grid = output_grid(cfg.model)
+        self._task: DetectionTask | None = None
+
+    def __call__(self, frames) -> Batch:
+        if self._task is None:
+            self._task = build_task(self.cfg)
+        batch = collate(frames)
+        batch.targets = self._task.targets_before_forward(batch, self.grid)
+        return batch
+
+    def __getstate__(self):
+        return {"cfg": self.cfg, "grid": self.grid, "_task": None}
+
+
+def training_collate(cfg: Config) -> Callable[[list], Batch]:
+    """The training loader's ``collate_fn``: with the targets when ``train.targets_in_loader``
+    and there are workers to assign them (``data.num_workers > 0``) and the task's targets
+    do not depend on the forward; else the plain :func:`~pillar_od.data.frame.collate`."""
+    if cfg.train.targets_in_loader and cfg.data.num_workers > 0 and build_task(cfg).targets_known_before_forward:
+        return CollateWithTargets(cfg)
+    return collate
+
+
 def build_data(cfg: Config, dist: DistInfo) -> TrainingData:
     """The splits and the training loader: (seed, epoch, index) decides every frame and its
     augmentation, whatever the number of workers and processes."""
@@ -155,7 +189,7 @@ def build_data(cfg: Config, dist: DistInfo) -> TrainingData:
         TrainingFrames(train_set, build_augmentation(cfg.data.augment), tc.seed),
         batch_size=tc.batch_size,
         sampler=sampler,
-        collate_fn=collate,
+        collate_fn=training_collate(cfg),
         num_workers=workers,
         persistent_workers=workers > 0,
         pin_memory=dist.device.type == "cuda",
@@ -355,8 +389,11 @@ def train_step(state: TrainingState, batch, cfg: Config, device: torch.device, a
     """One optimisation step on ``batch`` (forward, loss, backward, clipping, Adam, the
     schedule, the EMA); returns the loss terms and the gradient norm before clipping."""
     batch = batch.to(device, non_blocking=True)
-    # Before the forward where they can be: see DetectionTask.targets_before_forward.
-    targets = state.task.targets_before_forward(batch, state.model.output_grid)
+    # Made by the loader's workers (CollateWithTargets), or here before the forward where
+    # they can be: see DetectionTask.targets_before_forward.
+    targets = batch.targets
+    if targets is None:
+        targets = state.task.targets_before_forward(batch, state.model.output_grid)
     with autocast(device, amp_dtype):
         output = state.trained(batch.points, batch.point_batch, batch.batch_size)
     loss = compute_loss(state.task, output, batch, targets)

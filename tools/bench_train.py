@@ -61,7 +61,11 @@ def training_step(preset: str, args, device: torch.device, variant: tuple[str, l
     val = build_dataset(cfg.data, "val")  # no augmentation: the same batches for every version
     frames = [val[i] for i in range(min(args.frames, len(val)))]
     b = cfg.train.batch_size
-    batches = [collate([frames[(k + j) % len(frames)] for j in range(b)]) for k in range(len(frames))]
+    # The training loader's collate: with the targets when its workers assign them
+    # (train.targets_in_loader), so the step is the one training runs. An older tree (a
+    # baseline) has only the plain collate.
+    collate_fn = getattr(training, "training_collate", lambda cfg: collate)(cfg)
+    batches = [collate_fn([frames[(k + j) % len(frames)] for j in range(b)]) for k in range(len(frames))]
     if device.type == "cuda":
         batches = [x.pin_memory() for x in batches]
     state = training.build_state(cfg, DistInfo(device=device), 10_000, amp)

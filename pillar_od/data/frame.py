@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import torch
 
@@ -85,6 +86,9 @@ class Batch:
         box_counts, ignore_counts: boxes and ignore regions per frame, on the host: frame b's
             rows are a slice of ``boxes`` (``ignore_boxes``), so code on a GPU can take
             them without reading ``box_batch`` back.
+        targets: the detection task's targets of the batch when the DataLoader's workers
+            assigned them (``train.targets_in_loader``; a
+            :class:`~pillar_od.task.base.Targets`), else None.
     """
 
     points: torch.Tensor
@@ -100,6 +104,7 @@ class Batch:
     frames: list[Frame] = field(default_factory=list, repr=False)
     box_counts: tuple[int, ...] = ()
     ignore_counts: tuple[int, ...] = ()
+    targets: Any = None
 
     def frame_slices(self, counts: tuple[int, ...]) -> list[slice]:
         """Per frame, the slice of its rows in a per-frame concatenation with ``counts``."""
@@ -113,12 +118,14 @@ class Batch:
         return len(self.frame_ids)
 
     def to(self, device, non_blocking: bool = False) -> Batch:
-        """Moves the tensors (not ``frames``) to ``device``."""
+        """Moves the tensors and ``targets`` (not ``frames``) to ``device``."""
         moved = {
             f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
             for f in fields(self)
             if isinstance(getattr(self, f.name), torch.Tensor)
         }
+        if self.targets is not None:
+            moved["targets"] = self.targets.to(device, non_blocking=non_blocking)
         return replace(self, **moved)
 
     def pin_memory(self) -> Batch:
@@ -128,6 +135,8 @@ class Batch:
             for f in fields(self)
             if isinstance(getattr(self, f.name), torch.Tensor)
         }
+        if self.targets is not None:
+            pinned["targets"] = self.targets.pin_memory()
         return replace(self, **pinned)
 
 

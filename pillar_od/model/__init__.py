@@ -1,6 +1,6 @@
 """The PillarOD network: views, decoration, PointNet, view CNNs, backbone, heads."""
 
-from .detector import PillarOD
+from .detector import PillarOD, output_grid
 from .views import BevView, CylindricalView, Grid, Projection, SphericalView, View, XzView, build_views
 
 __all__ = [
@@ -13,4 +13,5 @@ __all__ = [
     "View",
     "XzView",
     "build_views",
+    "output_grid",
 ]

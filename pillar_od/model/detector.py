@@ -30,7 +30,7 @@ from .decoration import PointDecoration
 from .layers import PointMLP, init_he_uniform, set_batch_norm
 from .pointnet import CanvasMax, gather_from_canvas, scatter_to_canvas
 from .view_net import ViewNet
-from .views import BevView, Projection, View, build_views
+from .views import BevView, Grid, Projection, View, build_views
 
 
 def check_point_chunk(point_chunk: int | None) -> int | None:
@@ -99,6 +99,12 @@ def union_of_intervals(intervals) -> list[tuple[float, float]]:
     return merged
 
 
+def output_grid(config: ModelConfig) -> Grid:
+    """The grid of the heads' output: the backbone's BEV canvas downsampled by
+    ``config.output_stride`` (targets are assigned on it)."""
+    return BevView(config.grid, limit_z=False).grid.downsample(config.output_stride)
+
+
 class PillarOD(nn.Module):
     """The detector of Wang et al. (ECCV 2020), configured by :class:`ModelConfig`."""
 
@@ -107,7 +113,7 @@ class PillarOD(nn.Module):
         self.config = config
         self.views = build_views(config)
         self.bev = BevView(config.grid, limit_z=False)  # the backbone's canvas, whether or not "bev" is a view
-        self.output_grid = self.bev.grid.downsample(config.output_stride)
+        self.output_grid = output_grid(config)
         self.channels_last = True
 
         self.decoration = PointDecoration(config)

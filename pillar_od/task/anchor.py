@@ -280,6 +280,10 @@ class AnchorTask(DetectionTask):
     def targets(self, output: AnchorOutput, batch: Batch) -> AnchorTargets:
         return self.targets_before_forward(batch, output.grid)
 
+    @property
+    def targets_known_before_forward(self) -> bool:
+        return True
+
     def targets_before_forward(self, batch: Batch, grid: Grid) -> AnchorTargets:
         """As :meth:`targets`: the anchors depend on the grid alone."""
         anchors = self.anchors(grid, batch.boxes.device)

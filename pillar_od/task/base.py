@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -72,6 +73,18 @@ class Targets:
     @property
     def num_positives(self) -> int:
         return int(self.positive_index.numel())
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Targets:
+        """The same targets with every tensor on ``device`` (those made in the DataLoader's
+        workers travel with their batch, :class:`~pillar_od.data.frame.Batch`)."""
+        return _map_tensors(self, lambda t: t.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> Targets:
+        return _map_tensors(self, lambda t: t.pin_memory())
+
+
+def _map_tensors(targets: Targets, move: Callable[[torch.Tensor], torch.Tensor]) -> Targets:
+    return replace(targets, **{f.name: move(getattr(targets, f.name)) for f in fields(targets)})
 
 
 @dataclass
@@ -144,6 +157,12 @@ class DetectionTask(ABC):
     def loss(self, output: Any, batch: Batch, targets: Any = None) -> LossTerms:  # the head's own types
         """The loss of ``output`` (the head's) against the ground truth of ``batch``, with
         ``targets`` assigned already (:meth:`targets_before_forward`) or, when None, here."""
+
+    @property
+    def targets_known_before_forward(self) -> bool:
+        """Whether :meth:`targets_before_forward` gives the targets (then the DataLoader's
+        workers may assign them: ``train.targets_in_loader``)."""
+        return False
 
     def targets_before_forward(self, batch: Batch, grid: Grid) -> Targets | None:
         """The targets of ``batch`` on the model's output ``grid`` when they do not depend on

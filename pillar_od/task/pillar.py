@@ -433,10 +433,15 @@ class PillarTask(DetectionTask):
     def targets(self, output: PillarOutput, batch: Batch) -> CellTargets:
         return self._assign(batch, output.grid, output.z_top)
 
+    @property
+    def targets_known_before_forward(self) -> bool:
+        # With the points' z reference the targets need the forward's highest returns.
+        return self.config.model.head.z_reference == "prior"
+
     def targets_before_forward(self, batch: Batch, grid: Grid) -> CellTargets | None:
         """As :meth:`targets`, when the head's z reference is its class prior: with
         ``points_top`` the targets need the forward's highest returns."""
-        return self._assign(batch, grid, None) if self.config.model.head.z_reference == "prior" else None
+        return self._assign(batch, grid, None) if self.targets_known_before_forward else None
 
     def _assign(self, batch: Batch, grid: Grid, z_top: torch.Tensor | None) -> CellTargets:
         loss = self.config.loss
