@@ -629,7 +629,8 @@ class TrainConfig:
     # targets_before_forward): the step then launches none of their kernels and has no
     # host synchronisation for them (the count of positives). Only with data.num_workers
     # > 0; without workers the step assigns them, on its device. The workers pay for it:
-    # about 12 ms of a core per Waymo-like frame, against about 80-160 ms to generate one.
+    # one core's 7 ms (pillar head) to 30 ms (anchor head) per Waymo-like frame, against
+    # 80-160 ms to generate one (this project's 2-core CPU machine, 2026-12-24).
     targets_in_loader: bool = True
     seed: int = 0
     log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
