@@ -103,10 +103,11 @@ def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) 
     cells = [part.permute(0, 2, 3, 1).reshape(b * h * w, part.shape[1]) for part in parts]
     if len(cells) > 1 and torch.compiler.is_compiling():
         # Inductor would turn the in-place sum below into out-of-place addmm's, each
-        # copying the running sum first: most likely the compiled frame's four canvas-sized
-        # copies (memcpy128, 0.135 ms a bf16 frame on an H200, 2026-12-24; see
-        # docs/benchmarks.md). The op keeps the sum out of its reach. Autocast does not look into the op: its operands get the
-        # dtype the products would have had.
+        # copying the running sum first: the compiled frame's four canvas-sized copies
+        # (memcpy128, 0.135 ms a bf16 frame on an H200), which were gone with this op in
+        # the next profile (2026-12-24, docs/benchmarks.md). The op keeps the sum out of
+        # Inductor's reach. Autocast does not look into the op: its operands get the dtype
+        # the products would have had.
         dtype = _product_dtype(cells[0], weights[0])
         out = _cell_linear_sum([c.to(dtype) for c in cells], [wt.to(dtype) for wt in weights])
     else:
