@@ -37,6 +37,7 @@ a warning.
 
 from __future__ import annotations
 
+import copy
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -50,6 +51,7 @@ from .config import Config, config_from_dict
 from .data.conventions import named_feature_columns
 from .model import PillarOD
 from .model.detector import check_point_chunk
+from .model.folding import fold_batch_norms
 from .task import Detections, DetectionTask, build_task
 from .task.decode import PaddedDetections
 
@@ -252,6 +254,7 @@ class Detector:
         cuda_graph: bool = False,
         compile_frame: bool = False,
         compile_options: dict[str, Any] | None = None,
+        fold_batch_norm: bool = False,
     ):
         """``point_chunk``: clouds with more kept points than this run the network's
         point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
@@ -262,7 +265,10 @@ class Detector:
         capacity and a CUDA device); ``compile_frame``: compile that path with
         ``torch.compile(fullgraph=True)`` (needs a capacity; the first call per batch size
         compiles, which takes tens of seconds); ``compile_options``: Inductor options for that
-        compilation (``torch.compile``'s ``options``, e.g. :func:`unmasked_concat_options`)."""
+        compilation (``torch.compile``'s ``options``, e.g. :func:`unmasked_concat_options`);
+        ``fold_batch_norm``: run a copy of ``model`` with every convolution's BatchNorm folded
+        into it, fused with its ReLU on CUDA (:func:`pillar_od.model.folding.fold_batch_norms`:
+        the same detections to float rounding)."""
         self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.capacity = check_capacity(capacity, cuda_graph, compile_frame, self.device)
@@ -272,6 +278,10 @@ class Detector:
         self.config = config
         self.task = build_task(config)
         self.model = model.to(self.device).eval()
+        self.fold_batch_norm = fold_batch_norm
+        if fold_batch_norm:
+            # A copy: the caller's model keeps its layers (and its state dict's names).
+            self.model = fold_batch_norms(copy.deepcopy(self.model))
         if model.channels_last:
             # Module.to takes memory_format (torch's overloads for it omit the keyword).
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -288,6 +298,7 @@ class Detector:
         cuda_graph: bool = False,
         compile_frame: bool = False,
         compile_options: dict[str, Any] | None = None,
+        fold_batch_norm: bool = False,
     ) -> Detector:
         """Loads a training checkpoint (``tools/train.py``); ``device`` defaults to CUDA when
         available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file. The
@@ -299,7 +310,9 @@ class Detector:
         model.load_state_dict(weights)
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        return cls(model, config, device, point_chunk, capacity, cuda_graph, compile_frame, compile_options)
+        return cls(
+            model, config, device, point_chunk, capacity, cuda_graph, compile_frame, compile_options, fold_batch_norm
+        )
 
     @torch.no_grad()
     def detect_batch(self, clouds: list[torch.Tensor]) -> list[Detections]:

@@ -238,19 +238,22 @@ def test_detect_tool_point_chunk_gives_the_same_boxes(checkpoint, cloud, tmp_pat
 
 
 def test_detect_tool_static_frame_path_gives_the_same_boxes(checkpoint, cloud, tmp_path, capsys):
-    """--capacity runs the static-shape path: the same boxes; --cuda-graph needs CUDA."""
+    """--capacity runs the static-shape path, --fold-batch-norm the folded model: the same
+    boxes; --cuda-graph needs CUDA."""
     path = tmp_path / "cloud.npy"
     np.save(path, cloud)
     results = []
-    for extra in ([], ["--capacity", str(len(cloud) + 1000)]):
+    capacity = ["--capacity", str(len(cloud) + 1000)]
+    for extra in ([], capacity, [*capacity, "--fold-batch-norm"]):
         out = tmp_path / f"out{len(extra)}"
         args = [str(checkpoint), str(path), "--out", str(out), "--score-threshold", "0", "--device", "cpu"]
         assert detect.main([*args, *extra]) == 0
         results.append(json.loads((out / "cloud.json").read_text()))
     assert len(results[0]["boxes"]) > 0
-    np.testing.assert_allclose(results[1]["boxes"], results[0]["boxes"], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(results[1]["scores"], results[0]["scores"], rtol=1e-5, atol=1e-6)
-    assert results[1]["labels"] == results[0]["labels"]
+    for result in results[1:]:
+        np.testing.assert_allclose(result["boxes"], results[0]["boxes"], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(result["scores"], results[0]["scores"], rtol=1e-5, atol=1e-6)
+        assert result["labels"] == results[0]["labels"]
     assert detect.main([str(checkpoint), str(path), "--device", "cpu", "--capacity", "0"]) == 2
     assert "capacity must be a positive int" in capsys.readouterr().err
     assert detect.main([str(checkpoint), str(path), "--device", "cpu", "--capacity", "10", "--cuda-graph"]) == 2

@@ -48,6 +48,7 @@ from pillar_od.data.frame import collate
 from pillar_od.devices import autocast_dtype
 from pillar_od.inference import StaticFrames, check_compile_options, unmasked_concat_options
 from pillar_od.model import PillarOD
+from pillar_od.model.folding import fold_batch_norms
 from pillar_od.model.pointnet import VALUES_ONLY_DEVICES
 from pillar_od.profiling import StageTimer, median_ms, profile_to_file, sync
 from pillar_od.task import build_task
@@ -92,6 +93,9 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     mean_points = statistics.mean(f.points.shape[0] for f in frames)
     torch.manual_seed(0)
     model = PillarOD(m).to(device, memory_format=torch.channels_last).eval()
+    if args.fold_batch_norm:
+        # Every inference path then runs the folded model (the training row has its own).
+        model = fold_batch_norms(model).to(memory_format=torch.channels_last)
     result = {"preset": preset, "points_per_frame": mean_points, "inference": [], "stages": {}, "train": None}
 
     def infer(net, dtype):
@@ -318,6 +322,12 @@ def main(argv=None) -> int:
         help="inference scatters without argmax (pillar_ext.scatter_max_values) on this device: "
         "'default' keeps the model's choice (pillar_od.model.pointnet.VALUES_ONLY_DEVICES)",
     )
+    parser.add_argument(
+        "--fold-batch-norm",
+        action="store_true",
+        help="time the model with its BatchNorms folded into the convolutions "
+        "(pillar_od.model.folding.fold_batch_norms; Detector(fold_batch_norm=True))",
+    )
     args = parser.parse_args(argv)
     try:
         options = parse_inductor_options(args.inductor)
@@ -352,6 +362,7 @@ def _run(args: argparse.Namespace, device: torch.device) -> int:
         f"# bench_model {date.today()} on {name}, torch {torch.__version__}, ops: {pillar_ext.compiled_ops_status()}"
         f", values-only scatter on: {sorted(VALUES_ONLY_DEVICES) or 'none'}"
         f", compiled-frame Inductor options: {args.inductor or 'default'}"
+        f", BatchNorm folded: {'yes' if args.fold_batch_norm else 'no'}"
     )
     results = [bench_preset(p, args, device) for p in args.preset]
     print_report(results, header)

@@ -80,6 +80,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="replay the static-shape frame path as a CUDA graph (needs --capacity and a CUDA device)",
     )
     parser.add_argument(
+        "--fold-batch-norm",
+        action="store_true",
+        help="fold each convolution's BatchNorm into it (and on CUDA its ReLU into one cuDNN call); "
+        "the same boxes to float rounding",
+    )
+    parser.add_argument(
         "--score-threshold", type=float, default=0.3, help="boxes drawn and written above this score (default 0.3)"
     )
     return parser.parse_args(argv)
@@ -147,6 +153,7 @@ def main(argv=None) -> int:
             point_chunk=args.point_chunk or None,
             capacity=args.capacity,
             cuda_graph=args.cuda_graph,
+            fold_batch_norm=args.fold_batch_norm,
         )
         points, origin_height = read_cloud(Path(args.points), detector, args)
     except (CheckpointError, ValueError) as exc:  # DataError is a ValueError
