@@ -137,6 +137,7 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
     ("train", "compile_point_mlps"): False,
     # Where the targets are assigned, not what they are: the same either way.
     ("train", "targets_in_loader"): True,
+    ("train", "crop_in_loader"): True,
 }
 
 

@@ -632,6 +632,12 @@ class TrainConfig:
     # one core's 7 ms (pillar head) to 30 ms (anchor head) per Waymo-like frame, against
     # 80-160 ms to generate one (this project's 2-core CPU machine, 2026-12-24).
     targets_in_loader: bool = True
+    # The points the detector would drop (out of range) dropped in the DataLoader's workers,
+    # by the model's own predicate (pillar_od.model.PointRange), so the forward skips its
+    # crop and the read-back of the kept count: the step's last host synchronisation. Only
+    # with data.num_workers > 0. The same points either way (the predicate rounds the same
+    # on every device).
+    crop_in_loader: bool = True
     seed: int = 0
     log_every: int = 20  # steps between log lines (JSONL, TensorBoard)
     checkpoint_every: int = 1000  # steps between checkpoints (and always at the end)

@@ -60,7 +60,7 @@ from .distributed import (
 )
 from .ema import ModelEMA, warn_if_too_short
 from .evaluation import EvalResult, evaluate_detector
-from .model import PillarOD, output_grid
+from .model import PillarOD, PointRange, output_grid
 from .progress import Progress
 from .schedule import TimeBudget, WarmupCosine
 from .task import DetectionTask, build_task
@@ -143,38 +143,59 @@ def build_split(cfg: Config, split: str) -> Dataset:
         raise ConfigError(f"data.dataset={cfg.data.dataset}, split {split!r}: {exc}") from exc
 
 
-class CollateWithTargets:
-    """A DataLoader ``collate_fn``: :func:`~pillar_od.data.frame.collate`, then the task's
-    targets of the batch on the CPU (``Batch.targets``), in the worker that made it.
+class TrainingCollate:
+    """A DataLoader ``collate_fn`` for training: :func:`~pillar_od.data.frame.collate`, then,
+    in the worker that made the batch, on the CPU:
 
-    For a task whose targets do not depend on the forward
-    (:meth:`~pillar_od.task.base.DetectionTask.targets_before_forward`); the step then
-    moves them to its device with the batch. Picklable: the workers build the task from
-    the config."""
+    - ``crop``: the points the detector would drop removed, by the model's own predicate
+      (:class:`~pillar_od.model.PointRange`), and ``Batch.points_in_range`` set, so the
+      forward skips its crop and the read-back of the kept count (a host synchronisation
+      per step: ``train.crop_in_loader``);
+    - ``targets``: the task's targets in ``Batch.targets``, for a task whose targets do not
+      depend on the forward (:meth:`~pillar_od.task.base.DetectionTask.targets_before_forward`;
+      ``train.targets_in_loader``). They are assigned on the uncropped batch, as the step
+      would: they read boxes only.
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
+    The step moves both to its device with the batch. Picklable: the workers build the task
+    and the range from the config."""
+
+    def __init__(self, cfg: Config, targets: bool, crop: bool):
+        if not (targets or crop):
+            raise ValueError("TrainingCollate with neither targets nor crop is the plain collate: use that")
+        self.cfg, self.targets, self.crop = cfg, targets, crop
         self.grid = output_grid(cfg.model)
         self._task: DetectionTask | None = None
+        self._range: PointRange | None = None
 
     def __call__(self, frames) -> Batch:
-        if self._task is None:
-            self._task = build_task(self.cfg)
         batch = collate(frames)
-        batch.targets = self._task.targets_before_forward(batch, self.grid)
+        if self.targets:
+            if self._task is None:
+                self._task = build_task(self.cfg)
+            batch.targets = self._task.targets_before_forward(batch, self.grid)
+        if self.crop:
+            if self._range is None:
+                self._range = PointRange.of(self.cfg.model)
+            kept = torch.nonzero(self._range(batch.points)).squeeze(1)
+            batch.points, batch.point_batch = batch.points[kept], batch.point_batch[kept]
+            batch.points_in_range = True
         return batch
 
     def __getstate__(self):
-        return {"cfg": self.cfg, "grid": self.grid, "_task": None}
+        return {**self.__dict__, "_task": None, "_range": None}
 
 
 def training_collate(cfg: Config) -> Callable[[list], Batch]:
-    """The training loader's ``collate_fn``: with the targets when ``train.targets_in_loader``
-    and there are workers to assign them (``data.num_workers > 0``) and the task's targets
-    do not depend on the forward; else the plain :func:`~pillar_od.data.frame.collate`."""
-    if cfg.train.targets_in_loader and cfg.data.num_workers > 0 and build_task(cfg).targets_known_before_forward:
-        return CollateWithTargets(cfg)
-    return collate
+    """The training loader's ``collate_fn``: :class:`TrainingCollate` where its workers have
+    work to do (``data.num_workers > 0``, and ``train.targets_in_loader`` for a task whose
+    targets do not depend on the forward, or ``train.crop_in_loader``); else the plain
+    :func:`~pillar_od.data.frame.collate`, and the step does both on its device."""
+    if cfg.data.num_workers == 0:
+        return collate
+    targets = cfg.train.targets_in_loader and build_task(cfg).targets_known_before_forward
+    if not (targets or cfg.train.crop_in_loader):
+        return collate
+    return TrainingCollate(cfg, targets=targets, crop=cfg.train.crop_in_loader)
 
 
 def build_data(cfg: Config, dist: DistInfo) -> TrainingData:
@@ -389,13 +410,14 @@ def train_step(state: TrainingState, batch, cfg: Config, device: torch.device, a
     """One optimisation step on ``batch`` (forward, loss, backward, clipping, Adam, the
     schedule, the EMA); returns the loss terms and the gradient norm before clipping."""
     batch = batch.to(device, non_blocking=True)
-    # Made by the loader's workers (CollateWithTargets), or here before the forward where
+    # Made by the loader's workers (TrainingCollate), or here before the forward where
     # they can be: see DetectionTask.targets_before_forward.
     targets = batch.targets
     if targets is None:
         targets = state.task.targets_before_forward(batch, state.model.output_grid)
     with autocast(device, amp_dtype):
-        output = state.trained(batch.points, batch.point_batch, batch.batch_size)
+        # Cropped by the workers (TrainingCollate): no crop, and no read-back, in the forward.
+        output = state.trained(batch.points, batch.point_batch, batch.batch_size, points_in_range=batch.points_in_range)
     loss = compute_loss(state.task, output, batch, targets)
     state.loss_watch.record(loss.total, state.step)
     state.optimizer.zero_grad(set_to_none=True)

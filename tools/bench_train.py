@@ -61,9 +61,9 @@ def training_step(preset: str, args, device: torch.device, variant: tuple[str, l
     val = build_dataset(cfg.data, "val")  # no augmentation: the same batches for every version
     frames = [val[i] for i in range(min(args.frames, len(val)))]
     b = cfg.train.batch_size
-    # The training loader's collate: with the targets when its workers assign them
-    # (train.targets_in_loader), so the step is the one training runs. An older tree (a
-    # baseline) has only the plain collate.
+    # The training loader's collate: with the targets and the crop when its workers do them
+    # (train.targets_in_loader, train.crop_in_loader), so the step is the one training
+    # runs. An older tree (a baseline) has only the plain collate.
     collate_fn = getattr(training, "training_collate", lambda cfg: collate)(cfg)
     batches = [collate_fn([frames[(k + j) % len(frames)] for j in range(b)]) for k in range(len(frames))]
     if device.type == "cuda":

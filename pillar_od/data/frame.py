@@ -89,6 +89,8 @@ class Batch:
         targets: the detection task's targets of the batch when the DataLoader's workers
             assigned them (``train.targets_in_loader``; a
             :class:`~pillar_od.task.base.Targets`), else None.
+        points_in_range: every point is one the detector's crop keeps (the workers cropped
+            the batch: ``train.crop_in_loader``), so the forward need not crop.
     """
 
     points: torch.Tensor
@@ -105,6 +107,7 @@ class Batch:
     box_counts: tuple[int, ...] = ()
     ignore_counts: tuple[int, ...] = ()
     targets: Any = None
+    points_in_range: bool = False
 
     def frame_slices(self, counts: tuple[int, ...]) -> list[slice]:
         """Per frame, the slice of its rows in a per-frame concatenation with ``counts``."""

@@ -1,6 +1,6 @@
 """The PillarOD network: views, decoration, PointNet, view CNNs, backbone, heads."""
 
-from .detector import PillarOD, output_grid
+from .detector import PillarOD, PointRange, output_grid
 from .views import BevView, CylindricalView, Grid, Projection, SphericalView, View, XzView, build_views
 
 __all__ = [
@@ -8,6 +8,7 @@ __all__ = [
     "CylindricalView",
     "Grid",
     "PillarOD",
+    "PointRange",
     "Projection",
     "SphericalView",
     "View",

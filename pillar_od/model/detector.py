@@ -105,6 +105,42 @@ def output_grid(config: ModelConfig) -> Grid:
     return BevView(config.grid, limit_z=False).grid.downsample(config.output_stride)
 
 
+class PointRange:
+    """The detector's crop: ``PointRange(...)(points)`` is ``[N]`` bool for ``points [N, 3 +
+    F]``, True where the point lies over the BEV grid and within the z range of at least one
+    view (``grid.z_range`` when no view is used); each view then sees only the points of its
+    own range, and the backbone's canvas all kept points.
+
+    :meth:`of` builds it from a model config alone, which is how the training loader's
+    workers crop a batch before the forward (:class:`pillar_od.training.TrainingCollate`);
+    :class:`PillarOD` holds one over its own views. Float32 throughout, and only subtractions,
+    products and comparisons (:meth:`Grid.cell_coordinates`), which round the same on every
+    device: the CPU's crop keeps the points the GPU's would."""
+
+    def __init__(self, views: list[View], canvas: BevView, z_range: tuple[float, float]):
+        self.views, self.canvas, self.z_range = views, canvas, z_range
+
+    @classmethod
+    def of(cls, config: ModelConfig) -> PointRange:
+        return cls(build_views(config), BevView(config.grid, limit_z=False), config.grid.z_range)
+
+    def __call__(self, points: torch.Tensor, canvas: Projection | None = None) -> torch.Tensor:
+        """``canvas``: the points' projection onto the backbone's canvas, when the caller has
+        it already."""
+        ranges = [view.z_range for view in self.views] or [self.z_range]
+        keep = (canvas if canvas is not None else self.canvas.project(points[:, :3])).valid
+        bounds = [r for r in ranges if r is not None]
+        if len(bounds) < len(ranges):
+            return keep
+        z = points[:, 2]
+        in_z = None
+        # Views of one z range (the default BEV and cylindrical) test it once.
+        for z0, z1 in union_of_intervals(bounds):
+            inside = (z >= z0) & (z < z1)
+            in_z = inside if in_z is None else in_z | inside
+        return keep & in_z if in_z is not None else torch.zeros_like(keep)
+
+
 class PillarOD(nn.Module):
     """The detector of Wang et al. (ECCV 2020), configured by :class:`ModelConfig`."""
 
@@ -114,6 +150,7 @@ class PillarOD(nn.Module):
         self.views = build_views(config)
         self.bev = BevView(config.grid, limit_z=False)  # the backbone's canvas, whether or not "bev" is a view
         self.output_grid = output_grid(config)
+        self.point_range = PointRange(self.views, self.bev, config.grid.z_range)
         self.channels_last = True
 
         self.decoration = PointDecoration(config)
@@ -196,22 +233,8 @@ class PillarOD(nn.Module):
         return self
 
     def in_range(self, points: torch.Tensor, canvas: Projection | None = None) -> torch.Tensor:
-        """``[N]`` bool: the point lies over the BEV grid and within the z range of at least
-        one view (``model.grid.z_range`` when no view is used); each view then sees only the
-        points of its own range, and the backbone's canvas all kept points. ``canvas``: the
-        points' projection onto the backbone's canvas, when the caller has it already."""
-        ranges = [view.z_range for view in self.views] or [self.config.grid.z_range]
-        keep = (canvas if canvas is not None else self.bev.project(points[:, :3])).valid
-        bounds = [r for r in ranges if r is not None]
-        if len(bounds) < len(ranges):
-            return keep
-        z = points[:, 2]
-        in_z = None
-        # Views of one z range (the default BEV and cylindrical) test it once.
-        for z0, z1 in union_of_intervals(bounds):
-            inside = (z >= z0) & (z < z1)
-            in_z = inside if in_z is None else in_z | inside
-        return keep & in_z if in_z is not None else torch.zeros_like(keep)
+        """``[N]`` bool: the points the forward keeps (:class:`PointRange`)."""
+        return self.point_range(points, canvas)
 
     def forward(
         self,
@@ -221,6 +244,7 @@ class PillarOD(nn.Module):
         timer=NULL_TIMER,
         point_chunk: int | None = None,
         point_mask: torch.Tensor | None = None,
+        points_in_range: bool = False,
     ):
         """Runs the detector on a batch; returns the head's output (for the pillar head a
         :class:`pillar_od.task.pillar.PillarOutput`), which :mod:`pillar_od.task` turns into
@@ -242,6 +266,12 @@ class PillarOD(nn.Module):
                 the data, so the forward can be captured in a CUDA graph
                 (:class:`pillar_od.inference.Detector` with ``capacity``). The output
                 equals the cropped forward's up to float rounding in the MLPs.
+            points_in_range: every point is one the crop keeps (:meth:`in_range`) already,
+                so the forward skips the crop and its read-back of the kept count (the
+                training loader's workers crop each batch so:
+                :class:`pillar_od.training.TrainingCollate`). Nothing checks it: a point out
+                of range would stay, off the grid of the views it misses but in the point
+                MLPs' statistics.
         """
         f = self.config.point_features
         if points.dim() != 2 or points.shape[1] != 3 + f:
@@ -252,13 +282,15 @@ class PillarOD(nn.Module):
         chunk = check_point_chunk(point_chunk)
         if point_mask is not None:
             self._check_point_mask(point_mask, points, chunk)
+            if points_in_range:
+                raise ValueError("point_mask and points_in_range exclude each other: the mask marks the kept rows")
         elif chunk is not None and points.shape[0] > chunk:
             return self._forward_chunked(points, point_batch, batch_size, timer, chunk)
         cl = self.channels_last
 
         with timer.section("decoration"):
             points, point_batch, keep, projections, bev, decorated = self.decoration_stage(
-                points, point_batch, batch_size, point_mask
+                points, point_batch, batch_size, point_mask, points_in_range
             )
 
         with timer.section("point_mlps"):
@@ -292,22 +324,23 @@ class PillarOD(nn.Module):
         point_batch: torch.Tensor,
         batch_size: int,
         point_mask: torch.Tensor | None = None,
+        points_in_range: bool = False,
     ) -> DecorationStage:
         """The forward's first stage, in float32 whatever the autocast: the crop to the range
-        (``point_mask=None``, one read-back) or, for the static frame, the range mask beside
-        ``point_mask``; every view's projection; the decorated points. Arguments as in
-        :meth:`forward` (not checked again here)."""
+        (``point_mask=None``, one read-back; none either with ``points_in_range``) or, for
+        the static frame, the range mask beside ``point_mask``; every view's projection; the
+        decorated points. Arguments as in :meth:`forward` (not checked again here)."""
         with torch.autocast(points.device.type, enabled=False):
             points = points.float()
             # Every point's cell of the backbone's canvas, made once: the crop, the canvas
             # and the BEV view (the same grid, limited in z) all use it.
             on_canvas = self.bev.project(points[:, :3])
             keep = None
-            if point_mask is None:
+            if point_mask is None and not points_in_range:
                 kept = torch.nonzero(self.in_range(points, on_canvas)).squeeze(1)  # one read-back for all three
                 points, point_batch = points[kept], point_batch[kept]
                 on_canvas = Projection(coords=on_canvas.coords[kept], cell=on_canvas.cell[kept])
-            else:
+            elif point_mask is not None:
                 keep = point_mask & self.in_range(points, on_canvas)
             projections, bev, named = self._project(points[:, :3], keep, on_canvas)
             decorated = self.decoration(points, point_batch, batch_size, named)
