@@ -254,7 +254,7 @@ class Detector:
         cuda_graph: bool = False,
         compile_frame: bool = False,
         compile_options: dict[str, Any] | None = None,
-        fold_batch_norm: bool = False,
+        fold_batch_norm: bool = True,
     ):
         """``point_chunk``: clouds with more kept points than this run the network's
         point-wise stages this many points at a time (:meth:`PillarOD.forward`; same
@@ -268,7 +268,8 @@ class Detector:
         compilation (``torch.compile``'s ``options``, e.g. :func:`unmasked_concat_options`);
         ``fold_batch_norm``: run a copy of ``model`` with every convolution's BatchNorm folded
         into it, fused with its ReLU on CUDA (:func:`pillar_od.model.folding.fold_batch_norms`:
-        the same detections to float rounding)."""
+        the same detections to float rounding; 0.48 ms of a 5.4 ms bf16 frame on an H100,
+        docs/benchmarks.md); False runs the layers as trained."""
         self.point_chunk = check_point_chunk(point_chunk)
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.capacity = check_capacity(capacity, cuda_graph, compile_frame, self.device)
@@ -298,7 +299,7 @@ class Detector:
         cuda_graph: bool = False,
         compile_frame: bool = False,
         compile_options: dict[str, Any] | None = None,
-        fold_batch_norm: bool = False,
+        fold_batch_norm: bool = True,
     ) -> Detector:
         """Loads a training checkpoint (``tools/train.py``); ``device`` defaults to CUDA when
         available. Raises :class:`pillar_od.checkpoint.CheckpointError` for a bad file. The

@@ -238,14 +238,14 @@ def test_detect_tool_point_chunk_gives_the_same_boxes(checkpoint, cloud, tmp_pat
 
 
 def test_detect_tool_static_frame_path_gives_the_same_boxes(checkpoint, cloud, tmp_path, capsys):
-    """--capacity runs the static-shape path, --fold-batch-norm the folded model: the same
-    boxes; --cuda-graph needs CUDA."""
+    """--capacity runs the static-shape path, --no-fold-batch-norm the model's layers as
+    trained (the default folds them): the same boxes; --cuda-graph needs CUDA."""
     path = tmp_path / "cloud.npy"
     np.save(path, cloud)
     results = []
     capacity = ["--capacity", str(len(cloud) + 1000)]
-    for extra in ([], capacity, [*capacity, "--fold-batch-norm"]):
-        out = tmp_path / f"out{len(extra)}"
+    for extra in ([], capacity, [*capacity, "--no-fold-batch-norm"], ["--no-fold-batch-norm"]):
+        out = tmp_path / f"out{len(results)}"
         args = [str(checkpoint), str(path), "--out", str(out), "--score-threshold", "0", "--device", "cpu"]
         assert detect.main([*args, *extra]) == 0
         results.append(json.loads((out / "cloud.json").read_text()))

@@ -93,9 +93,6 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
     mean_points = statistics.mean(f.points.shape[0] for f in frames)
     torch.manual_seed(0)
     model = PillarOD(m).to(device, memory_format=torch.channels_last).eval()
-    if args.fold_batch_norm:
-        # Every inference path then runs the folded model (the training row has its own).
-        model = fold_batch_norms(model).to(memory_format=torch.channels_last)
     result = {"preset": preset, "points_per_frame": mean_points, "inference": [], "stages": {}, "train": None}
 
     def infer(net, dtype):
@@ -112,6 +109,11 @@ def bench_preset(preset: str, args, device: torch.device) -> dict:
         model(*inputs[0], 1)
     flops = counter.get_total_flops()
     result["gflops_per_frame"] = flops / 1e9
+    if args.fold_batch_norm:
+        # Every inference path then runs the folded model, as Detector does by default (the
+        # training row has its own). Its FLOPs are the ones counted above: the counter does
+        # not see into the fused operator, and folding changes no product.
+        model = fold_batch_norms(model).to(memory_format=torch.channels_last)
 
     def static(dtype, cuda_graph: bool, compile_frame: bool = False):
         # One runner per dtype: a CUDA graph bakes the autocast dtype in.
@@ -324,9 +326,10 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--fold-batch-norm",
-        action="store_true",
-        help="time the model with its BatchNorms folded into the convolutions "
-        "(pillar_od.model.folding.fold_batch_norms; Detector(fold_batch_norm=True))",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="time the model with its BatchNorms folded into the convolutions, as Detector does by "
+        "default (pillar_od.model.folding.fold_batch_norms); --no-fold-batch-norm: unfolded",
     )
     args = parser.parse_args(argv)
     try:

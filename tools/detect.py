@@ -81,9 +81,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--fold-batch-norm",
-        action="store_true",
-        help="fold each convolution's BatchNorm into it (and on CUDA its ReLU into one cuDNN call); "
-        "the same boxes to float rounding",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="fold each convolution's BatchNorm into it, and on CUDA its ReLU into one cuDNN call (the "
+        "default; the same boxes to float rounding); --no-fold-batch-norm runs the layers as trained",
     )
     parser.add_argument(
         "--score-threshold", type=float, default=0.3, help="boxes drawn and written above this score (default 0.3)"

@@ -98,10 +98,11 @@ def test_folded_parameters_are_buffers_without_gradients():
 def test_detector_with_folded_batch_norms_gives_the_same_detections():
     cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.pre_nms_top_k=400"])
     model, _ = folded_pair(cfg)
-    plain = Detector(model, cfg, "cpu")
-    folded = Detector(model, cfg, "cpu", fold_batch_norm=True)
+    plain = Detector(model, cfg, "cpu", fold_batch_norm=False)
+    folded = Detector(model, cfg, "cpu")  # the default
     assert any(isinstance(m, nn.BatchNorm2d) for m in model.modules()), "the caller's model is left as it was"
     assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.model.modules())
+    assert any(isinstance(m, nn.BatchNorm2d) for m in plain.model.modules())
     for seed in range(2):
         prepared = plain.prepare_points(make_frame(seed, num_pedestrians=1).points)
         assert_same_boxes(
@@ -219,8 +220,8 @@ def test_cuda_compiled_folded_frame_gives_the_unfolded_detections():
     kernel, one graph) against the unfolded eager detections, TF32 off."""
     cfg = tiny_config(None, ["decode.score_threshold=0.0", "decode.pre_nms_top_k=400"])
     model, _ = folded_pair(cfg)
-    plain = Detector(model, cfg, "cuda", capacity=20_000)
-    folded = Detector(model, cfg, "cuda", capacity=20_000, cuda_graph=True, compile_frame=True, fold_batch_norm=True)
+    plain = Detector(model, cfg, "cuda", capacity=20_000, fold_batch_norm=False)
+    folded = Detector(model, cfg, "cuda", capacity=20_000, cuda_graph=True, compile_frame=True)
     tf32 = torch.backends.cudnn.allow_tf32
     torch.backends.cudnn.allow_tf32 = False
     try:
