@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import pytest
+import torch
+
 from pillar_od.config import load_config
 
 # Keeps every structural choice of a preset (views, strides, classes, heading, layer counts)
@@ -32,3 +35,14 @@ TINY_MODEL = [
 
 def tiny_config(preset: str | None = None, extra: list[str] = ()):
     return load_config(preset, TINY_MODEL + list(extra))
+
+
+@pytest.fixture(autouse=True)
+def fresh_dynamo_caches():
+    """torch.compile caches compiled code per Python function, at most
+    ``torch._dynamo.config.recompile_limit`` (8) versions of it, and every
+    ``StaticFrames`` instance compiles the same ``_frame`` method for its own buffers: in one
+    pytest process the ninth compiled frame raised (FailOnRecompileLimitHit, H100 2026-12-24).
+    Each test starts with empty caches, as a process of its own would."""
+    torch._dynamo.reset()
+    yield

@@ -10,12 +10,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import shapely
 import torch
 
 
 def bev_polygons(boxes: torch.Tensor) -> np.ndarray:
     """shapely polygons of the BEV rectangles of ``boxes [K, 7]``, built in float64."""
+    # Imported here: the scene generators below need no shapely, and the model tests that
+    # use them run on machines without it (the lent GPUs).
+    import shapely
+
     b = boxes.detach().cpu().double().numpy()
     c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
     signs = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
@@ -32,6 +35,8 @@ def exact_iou(a: torch.Tensor, b: torch.Tensor, iou_type: str, aligned: bool = F
     Boxes need positive sizes. "3d" is BEV intersection area times z overlap over the union
     volume.
     """
+    import shapely
+
     an, bn = a.detach().cpu().double().numpy(), b.detach().cpu().double().numpy()
     pa, pb = bev_polygons(a), bev_polygons(b)
     if not aligned:
