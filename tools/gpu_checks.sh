@@ -14,7 +14,8 @@
 # before the CUDA tests and run beside them).
 # BENCH_MODEL_B_ARGS / BENCH_MODEL_B_TREE: bench_model a second time with these arguments
 # added, or with that carried tree's pillar_od (an A/B).
-# TESTS_PATHS narrows the CUDA tests (default: tests). Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
+# TESTS_PATHS narrows the CUDA tests (default: tests); TESTS_K selects among them by a pytest
+# -k expression, spaces allowed ("folded or compiled_frame"). Each step has a time limit (TESTS_TIMEOUT, BENCH_TIMEOUT) so that one hang cannot eat a
 # whole lease; what a step printed before it was stopped is still in $OUT.
 # PREBUILT=1 skips the build (a carried pillar_ext/_C*.so); KEEP_LIB=1 returns the built one, gzipped, in $OUT.
 # Wheels for test-only packages missing on the machine may be carried in .whl/.
@@ -89,7 +90,7 @@ if want tests; then
   # --only-binary=:all: --platform manylinux2014_x86_64 --no-deps -d .whl`.
   python3 -c "import shapely" 2>/dev/null || echo "WARNING: no shapely here: the geometry op tests will not collect; carry its wheel in .whl/"
   # shellcheck disable=SC2086
-  timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda ${TESTS_PATHS:-tests} 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
+  timeout "${TESTS_TIMEOUT:-240}" python3 -m pytest -q -rs -m cuda ${TESTS_K:+-k "$TESTS_K"} ${TESTS_PATHS:-tests} 2>&1 | tee "$OUT/tests_cuda.log" | tail -40
   note_rc "${PIPESTATUS[0]}"
 fi
 if want bench_ops; then
