@@ -264,10 +264,11 @@ class Detector:
         path (module docstring); ``cuda_graph``: replay that path as a CUDA graph (needs a
         capacity and a CUDA device); ``compile_frame``: compile that path with
         ``torch.compile(fullgraph=True)`` (needs a capacity; the first call per batch size
-        compiles, which takes tens of seconds; torch.compile keeps at most
-        ``torch._dynamo.config.recompile_limit``, 8, compiled frames per process, whatever
-        the detector or batch size they belong to, and the next one raises:
-        ``torch._dynamo.reset()`` or a higher limit makes room); ``compile_options``: Inductor options for that
+        compiles, which takes tens of seconds; torch.compile keeps the versions of the
+        frame it compiles, one per model structure, batch size and autocast setting met in
+        the process, at most ``torch._dynamo.config.recompile_limit`` (8) of them, and the
+        next one raises: ``torch._dynamo.reset()`` or a higher limit makes room);
+        ``compile_options``: Inductor options for that
         compilation (``torch.compile``'s ``options``, e.g. :func:`unmasked_concat_options`);
         ``fold_batch_norm``: run a copy of ``model`` with every convolution's BatchNorm folded
         into it, fused with its ReLU on CUDA (:func:`pillar_od.model.folding.fold_batch_norms`:

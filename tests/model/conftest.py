@@ -39,10 +39,11 @@ def tiny_config(preset: str | None = None, extra: list[str] = ()):
 
 @pytest.fixture(autouse=True)
 def fresh_dynamo_caches():
-    """torch.compile caches compiled code per Python function, at most
-    ``torch._dynamo.config.recompile_limit`` (8) versions of it, and every
-    ``StaticFrames`` instance compiles the same ``_frame`` method for its own buffers: in one
-    pytest process the ninth compiled frame raised (FailOnRecompileLimitHit, H100 2026-12-24).
-    Each test starts with empty caches, as a process of its own would."""
+    """torch.compile keeps its compiled versions of a function per process, at most
+    ``torch._dynamo.config.recompile_limit`` (8), and every ``StaticFrames`` compiles the
+    same ``_frame`` method: each new model structure (head, views, a folded model), batch
+    size or autocast setting adds a version, and in one pytest process of the CUDA tests
+    the ninth raised (FailOnRecompileLimitHit, H100 2026-12-24). Each test starts with
+    empty caches, as a process of its own would."""
     torch._dynamo.reset()
     yield
