@@ -110,3 +110,20 @@ def test_flops_of_the_split_linear_layer_are_counted():
     with FlopCounterMode(display=False) as whole:
         torch.cat(parts, 1).permute(0, 2, 3, 1).reshape(20, 11) @ torch.cat(weights, 1).t()
     assert split.get_total_flops() == whole.get_total_flops() == 2 * 20 * 11 * 7
+
+
+def test_folding_changes_neither_the_counted_flops_nor_the_floor(tmp_path, capsys):
+    """The folded model's fused operator is opaque to the FLOP counter: the FLOPs (and the
+    floor made from them) are counted on the unfolded model, so --fold-batch-norm (the
+    default) and --no-fold-batch-norm report the same ones; the header says which ran."""
+    gflops = {}
+    for flag in ("--fold-batch-norm", "--no-fold-batch-norm"):
+        out = tmp_path / f"{flag}.json"
+        args = ["--device", "cpu", "--preset", "synthetic_tiny", "--iters", "1", "--warmup", "0", "--frames", "1"]
+        args += ["--dtypes", "fp32", "--paths", "eager", "--threads", "1", "--json", str(out), flag]
+        assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 0
+        (result,) = json.loads(out.read_text())["results"]
+        gflops[flag] = result["gflops_per_frame"]
+        folded = "yes" if flag == "--fold-batch-norm" else "no"
+        assert f"BatchNorm folded: {folded}" in capsys.readouterr().out
+    assert gflops["--fold-batch-norm"] == gflops["--no-fold-batch-norm"] > 0
