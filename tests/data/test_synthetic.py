@@ -412,6 +412,19 @@ def test_cache_key_changes_with_every_field_that_changes_frames():
     assert cache_module.FrameCache("/c", "a").folder != cache_module.FrameCache("/c", "b").folder
 
 
+def test_a_cache_folder_under_the_home_directory_is_expanded(tmp_path, monkeypatch):
+    """``cache_dir="~/.cache/pillar-od"`` (the docs' example) is the user's cache, not a
+    folder named "~" below the working directory."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    folder = cache_module.FrameCache("~/.cache/pillar-od", "a").folder
+    assert folder.parent == tmp_path / ".cache" / "pillar-od"
+    config = dataclasses.replace(TINY, cache_dir="~/.cache/pillar-od")
+    SyntheticDataset(config, "train")[0]
+    assert any((tmp_path / ".cache" / "pillar-od").glob("synthetic-*/train_*.npz"))
+    assert not (tmp_path / "~").exists()
+
+
 def test_multi_worker_dataloader_yields_the_same_frames():
     dataset = SyntheticDataset(dataclasses.replace(TINY, train_frames=4), "train")
     loader = torch.utils.data.DataLoader(dataset, batch_size=2, num_workers=2, collate_fn=collate)

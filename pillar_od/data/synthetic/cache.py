@@ -32,7 +32,8 @@ class FrameCache:
 
     def __init__(self, root: str | os.PathLike, config_key: str):
         key = hashlib.sha256(f"format{FORMAT_VERSION}:{config_key}".encode()).hexdigest()[:20]
-        self.folder = Path(root) / f"synthetic-{key}"
+        # "~/.cache/pillar-od" is the user's cache, not a folder named "~" in the working one.
+        self.folder = Path(root).expanduser() / f"synthetic-{key}"
 
     def path(self, split: str, index: int) -> Path:
         return self.folder / f"{split}_{index:07d}.npz"
