@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 
 from pillar_od.data import Frame, FrameDataset, collate
+from pillar_od.data.custom import CustomDataset
+from pillar_od.data.kitti import KittiDataset
+from pillar_od.data.waymo import WaymoDataset
 
 
 def make_frame(index: int) -> Frame:
@@ -76,3 +81,20 @@ def test_seeded_augmentation_is_the_same_with_any_number_of_workers():
     loader = torch.utils.data.DataLoader(dataset, batch_size=2, num_workers=2, collate_fn=collate)
     parallel = [f.meta["draw"] for batch in loader for f in batch.frames]
     assert parallel == serial
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda root: KittiDataset(root), "KITTI root {} is not a folder"),
+        (lambda root: WaymoDataset(root), "Waymo root {} is not a folder"),
+        (lambda root: CustomDataset(root, {"car": 1}), "custom dataset root {} has no points/ folder"),
+    ],
+    ids=["kitti", "waymo", "custom"],
+)
+def test_dataset_roots_expand_the_home_directory(make, message, tmp_path, monkeypatch):
+    """``--set data.kitti.roots=[~/kitti]`` reaches the dataset with its tilde (the shell
+    expands none after "="): the root is the user's folder, as the error names it."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with pytest.raises(ValueError, match=re.escape(message.format(tmp_path / "nowhere"))):
+        make("~/nowhere")

@@ -227,7 +227,7 @@ class CustomDataset(FileFrameDataset):
         on_bad_frame: str = "raise",
         transform: Transform | None = None,
     ):
-        self.root = Path(root)
+        self.root = Path(root).expanduser()  # "~/data": the shell leaves a tilde after "=" alone
         if not (self.root / "points").is_dir():
             raise ValueError(f"custom dataset root {self.root} has no points/ folder")
         self.class_map = dict(class_map)

@@ -149,7 +149,7 @@ class KittiDataset(FileFrameDataset):
         on_bad_frame: str = "raise",
         transform: Transform | None = None,
     ):
-        self.root = Path(root)
+        self.root = Path(root).expanduser()  # "~/data": the shell leaves a tilde after "=" alone
         if not self.root.is_dir():
             raise ValueError(f"KITTI root {self.root} is not a folder")
         self.split = split

@@ -85,7 +85,7 @@ class WaymoDataset(FileFrameDataset):
         on_bad_frame: str = "raise",
         transform: Transform | None = None,
     ):
-        self.root = Path(root)
+        self.root = Path(root).expanduser()  # "~/data": the shell leaves a tilde after "=" alone
         if not self.root.is_dir():
             raise ValueError(f"Waymo root {self.root} is not a folder")
         self.classes = tuple(int(c) for c in classes)
