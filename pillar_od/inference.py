@@ -283,7 +283,6 @@ class Detector:
         self.config = config
         self.task = build_task(config)
         self.model = model.to(self.device).eval()
-        self.fold_batch_norm = fold_batch_norm
         if fold_batch_norm:
             # A copy: the caller's model keeps its layers (and its state dict's names).
             self.model = fold_batch_norms(copy.deepcopy(self.model))
