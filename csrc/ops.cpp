@@ -76,4 +76,17 @@ TORCH_LIBRARY(pillar_ext, m) {
   m.def(
       "pillar_statistics(Tensor coords, Tensor pillar, SymInt num_pillars, bool log_count) -> "
       "Tensor");
+
+  // Training-mode BatchNorm over the rows of input [N, C] (N >= 2), then ReLU, fused.
+  // out [N, C] (input's dtype) = relu((input - mean) * invstd * weight + bias); mean and
+  // invstd = 1 / sqrt(biased variance + eps) are [C] in the accumulation dtype (float32, or
+  // float64 for float64 input), as are weight and bias.
+  m.def(
+      "batch_norm_relu(Tensor input, Tensor weight, Tensor bias, float eps) -> (Tensor, Tensor, "
+      "Tensor)");
+  // (grad_input [N, C], grad_weight [C], grad_bias [C]); the ReLU mask is recomputed from
+  // input and the statistics.
+  m.def(
+      "batch_norm_relu_backward(Tensor grad_out, Tensor input, Tensor weight, Tensor bias, "
+      "Tensor mean, Tensor invstd) -> (Tensor, Tensor, Tensor)");
 }

@@ -1,6 +1,6 @@
 """pillar_ext: the operator library of pillar-od.
 
-Six ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fake kernel for
+Seven ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fake kernel for
 ``torch.compile`` and, where differentiable, autograd:
 
 - :func:`scatter_max`: point -> pillar pooling by maximum (with argmax);
@@ -13,6 +13,8 @@ Six ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fake 
 - :func:`points_in_boxes`: which box contains each point.
 - :func:`pillar_statistics`: per point, the count, mean and covariance of its pillar
   (point decoration).
+- :func:`batch_norm_relu`: training-mode BatchNorm over the rows of ``[N, C]`` then ReLU,
+  fused, returning the batch mean and invstd (the per-point MLPs).
 
 Boxes are ``(x, y, z, l, w, h, heading)``: geometric centre, length along the heading, heading
 in radians counter-clockwise about +z from +x. When the compiled library is missing, the
@@ -20,6 +22,7 @@ references run instead (see :func:`has_compiled_ops`).
 """
 
 from . import _loader
+from .ops.batch_norm_relu import batch_norm_relu
 from .ops.bilinear_gather import bilinear_gather
 from .ops.box_iou import box_iou_3d, box_iou_bev
 from .ops.nms_rotated import batched_nms_rotated, nms_rotated
@@ -42,6 +45,7 @@ def compiled_ops_status() -> str:
 
 
 __all__ = [
+    "batch_norm_relu",
     "batched_nms_rotated",
     "bilinear_gather",
     "box_iou_3d",

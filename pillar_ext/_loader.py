@@ -31,6 +31,8 @@ OP_NAMES = (
     "nms_rotated_padded",
     "points_in_boxes",
     "pillar_statistics",
+    "batch_norm_relu",
+    "batch_norm_relu_backward",
 )
 
 

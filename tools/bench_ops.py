@@ -357,13 +357,68 @@ def geometry_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
     return cases
 
 
+def norm_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
+    """batch_norm_relu: the per-point MLP's BatchNorm1d + ReLU in training.
+
+    [300,000, 128] and [1,200,000, 128] at scale 1 (the training step's point counts), in
+    bf16 and fp32, against what the model runs today: ``F.batch_norm(training=True)`` then
+    ``relu``, through torch's autograd. fwd+bwd takes the gradients of input, weight and
+    bias. The floor counts each input read once and each output written once (fwd: x read,
+    out written; bwd: x and grad_out read, grad_input written: 5 x N x C elements); the
+    fused kernels make two passes each way, 8 x N x C.
+    """
+    channels = 128
+    cases = []
+    for points in (max(2, round(300_000 * scale)), max(2, round(1_200_000 * scale))):
+        for dtype, name in ((torch.bfloat16, "bf16"), (torch.float32, "fp32")):
+            g = torch.Generator().manual_seed(points)
+            xs = [(torch.randn(points, channels, generator=g) * 2 + 1).to(dtype).to(device) for _ in range(sets)]
+            grads = [torch.randn(points, channels, generator=g).to(dtype).to(device) for _ in range(sets)]
+            weight = (torch.rand(channels, generator=g) + 0.5).to(device)
+            bias = (torch.randn(channels, generator=g) * 0.1).to(device)
+            leaves = [x.clone().requires_grad_() for x in xs]
+            w_leaf, b_leaf = weight.clone().requires_grad_(), bias.clone().requires_grad_()
+
+            def ours(k, xs=xs, w=weight, b=bias):
+                return pillar_ext.batch_norm_relu(xs[k], w, b)
+
+            def peer(k, xs=xs, w=weight, b=bias):
+                return torch.relu(F.batch_norm(xs[k], None, None, w, b, training=True))
+
+            def ours_bwd(k, leaves=leaves, grads=grads, w=w_leaf, b=b_leaf):
+                out, _, _ = pillar_ext.batch_norm_relu(leaves[k], w, b)
+                return torch.autograd.grad(out, (leaves[k], w, b), grads[k])
+
+            def peer_bwd(k, leaves=leaves, grads=grads, w=w_leaf, b=b_leaf):
+                out = torch.relu(F.batch_norm(leaves[k], None, None, w, b, training=True))
+                return torch.autograd.grad(out, (leaves[k], w, b), grads[k])
+
+            size = f"[{points:,}, {channels}] {name}"
+            element = points * channels * xs[0].element_size()
+            peer_name = "F.batch_norm(training) + relu"
+            cases.append(Case("batch_norm_relu fwd", size, ours, peer, peer_name, 2 * element))
+            cases.append(Case("batch_norm_relu fwd+bwd", size, ours_bwd, peer_bwd, peer_name, 5 * element))
+    return cases
+
+
 def run(
-    device: torch.device, scale: float, sets: int, warmup: int, reps: int, bandwidth: float | None, on_row=None
+    device: torch.device,
+    scale: float,
+    sets: int,
+    warmup: int,
+    reps: int,
+    bandwidth: float | None,
+    on_row=None,
+    only: str | None = None,
 ) -> list[Row]:
-    """Times every case; ``on_row(row)`` is called as each is measured (a step stopped by a
-    time limit still leaves the rows it finished)."""
+    """Times every case (or those whose op contains ``only``); ``on_row(row)`` is called as
+    each is measured (a step stopped by a time limit still leaves the rows it finished)."""
     rows = []
-    for case in feature_cases(device, scale, sets) + geometry_cases(device, scale, sets):
+    groups = (feature_cases, geometry_cases, norm_cases)
+    cases = [case for group in groups for case in group(device, scale, sets)]
+    for case in cases:
+        if only is not None and only not in case.op:
+            continue
         ours = median_ms(case.ours, device, sets, warmup, reps)
         peer = median_ms(case.peer, device, sets, warmup, reps) if case.peer else None
         gbps = case.bytes_moved / (ours * 1e-3) / 1e9 if case.bytes_moved else None
@@ -395,13 +450,14 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--reps", type=int, default=None, help="timed runs (default 50 CUDA, 10 CPU)")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
+    parser.add_argument("--only", default=None, help="time only the cases whose op contains this text")
     args = parser.parse_args()
     device = torch.device(args.device)
     scale = args.scale if args.scale is not None else (1.0 if device.type == "cuda" else 0.1)
     reps = args.reps if args.reps is not None else (50 if device.type == "cuda" else 10)
     bandwidth = copy_bandwidth_gbps(device)
     print_bench_header(device, bandwidth, HEAD)
-    rows = run(device, scale, args.sets, args.warmup, reps, bandwidth, on_row=print_row)
+    rows = run(device, scale, args.sets, args.warmup, reps, bandwidth, on_row=print_row, only=args.only)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(

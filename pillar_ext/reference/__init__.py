@@ -6,6 +6,7 @@ device torch supports, and are differentiable through torch's own autograd where
 They assume validated arguments: the public wrappers in ``pillar_ext.ops`` check first.
 """
 
+from .batch_norm_relu import batch_norm_relu_backward_reference, batch_norm_relu_reference
 from .bilinear_gather import bilinear_gather_reference
 from .box_iou import box_iou_reference
 from .nms_rotated import nms_rotated_reference
@@ -14,6 +15,8 @@ from .points_in_boxes import points_in_boxes_reference
 from .scatter_max import scatter_max_reference, scatter_max_values_reference
 
 __all__ = [
+    "batch_norm_relu_backward_reference",
+    "batch_norm_relu_reference",
     "bilinear_gather_reference",
     "box_iou_reference",
     "nms_rotated_reference",

@@ -1,0 +1,274 @@
+// batch_norm_relu on the CPU: training-mode BatchNorm over the rows of [N, C], then ReLU.
+//
+// Forward, two passes over the input:
+//   1. the rows are cut into chunks of kChunkRows (a fixed size, not one per thread), and
+//      each chunk keeps per-channel Welford statistics (mean, M2) in double; chunks run in
+//      parallel. The chunks are then merged in chunk order per channel with Chan's formula,
+//      so the statistics do not depend on the number of threads (never E[x^2] - E[x]^2,
+//      which cancels when the mean is large against the spread);
+//   2. out = relu((x - mean) * scale + bias) with scale = weight * invstd, in the
+//      accumulation dtype (float, or double for double input), rounded once.
+// Backward, two passes: per-chunk sums of g and g * (x - mean) in double, where
+// g = grad_out * (pre-activation > 0) with the pre-activation recomputed exactly as the
+// forward computed it (bn_pre: the same roundings, so the same mask), merged in chunk
+// order; then grad_input element-wise from per-channel coefficients.
+
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <tuple>
+#include <vector>
+
+#include "../batch_norm_relu_args.h"
+
+namespace pillar_ext {
+namespace {
+
+// Rows of one statistics chunk: its partials are C doubles a quantity, so 1,200,000 rows
+// of 128 channels keep 2,344 chunks (4.8 MB of partials).
+constexpr int64_t kChunkRows = 512;
+// Elements per task of the element-wise passes.
+constexpr int64_t kGrainElements = 1 << 15;
+
+int64_t grain_rows(int64_t channels) {
+  return std::max<int64_t>(1, kGrainElements / std::max<int64_t>(1, channels));
+}
+
+int64_t chunk_count(int64_t rows) { return (rows + kChunkRows - 1) / kChunkRows; }
+
+int64_t chunk_rows(int64_t chunk, int64_t rows) {
+  return std::min(kChunkRows, rows - chunk * kChunkRows);
+}
+
+template <typename scalar_t, typename acc_t>
+void forward_impl(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias, double eps,
+                  at::Tensor& out, at::Tensor& mean, at::Tensor& invstd) {
+  const int64_t n = x.size(0);
+  const int64_t c = x.size(1);
+  const scalar_t* x_p = x.data_ptr<scalar_t>();
+  const int64_t chunks = chunk_count(n);
+
+  // 1. Welford per chunk and channel, in double.
+  std::vector<double> part_mean(chunks * c), part_m2(chunks * c);
+  at::parallel_for(0, chunks, 1, [&](int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; ++k) {
+      double* mu = part_mean.data() + k * c;
+      double* m2 = part_m2.data() + k * c;
+      std::fill(mu, mu + c, 0.0);
+      std::fill(m2, m2 + c, 0.0);
+      const int64_t r0 = k * kChunkRows;
+      const int64_t count = chunk_rows(k, n);
+      for (int64_t i = 0; i < count; ++i) {
+        const scalar_t* row = x_p + (r0 + i) * c;
+        const double inv = 1.0 / static_cast<double>(i + 1);  // shared by the channels
+        for (int64_t j = 0; j < c; ++j) {
+          const double v = static_cast<double>(row[j]);
+          const double delta = v - mu[j];
+          mu[j] += delta * inv;
+          m2[j] += delta * (v - mu[j]);
+        }
+      }
+    }
+  });
+
+  // Chan's merge of the chunks, in chunk order, per channel.
+  acc_t* mean_p = mean.data_ptr<acc_t>();
+  acc_t* invstd_p = invstd.data_ptr<acc_t>();
+  at::parallel_for(0, c, 16, [&](int64_t j0, int64_t j1) {
+    for (int64_t j = j0; j < j1; ++j) {
+      double count = 0, mu = 0, m2 = 0;
+      for (int64_t k = 0; k < chunks; ++k) {
+        const double nb = static_cast<double>(chunk_rows(k, n));
+        const double total = count + nb;
+        const double delta = part_mean[k * c + j] - mu;
+        const double share = nb / total;
+        mu += delta * share;
+        m2 += part_m2[k * c + j] + delta * delta * count * share;
+        count = total;
+      }
+      const double var = m2 / count;  // biased, as BatchNorm normalises
+      mean_p[j] = static_cast<acc_t>(mu);
+      invstd_p[j] = static_cast<acc_t>(1.0 / std::sqrt(var + eps));
+    }
+  });
+
+  // 2. Apply: relu((x - mean) * scale + bias).
+  const acc_t* w_p = weight.data_ptr<acc_t>();
+  const acc_t* b_p = bias.data_ptr<acc_t>();
+  std::vector<acc_t> scale(c);
+  for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
+  scalar_t* out_p = out.data_ptr<scalar_t>();
+  at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      const scalar_t* row = x_p + i * c;
+      scalar_t* dst = out_p + i * c;
+      for (int64_t j = 0; j < c; ++j) {
+        const acc_t pre = bn_pre(static_cast<acc_t>(row[j]), mean_p[j], scale[j], b_p[j]);
+        dst[j] = static_cast<scalar_t>(bn_relu(pre));
+      }
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cpu(const at::Tensor& input,
+                                                                   const at::Tensor& weight,
+                                                                   const at::Tensor& bias,
+                                                                   double eps) {
+  check_batch_norm_relu_args(input, weight, bias, eps);
+  const int64_t n = input.size(0);
+  const int64_t c = input.size(1);
+  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
+  at::Tensor out = at::empty({n, c}, input.options());
+  at::Tensor mean = at::empty({c}, acc);
+  at::Tensor invstd = at::empty({c}, acc);
+  if (c == 0) return {out, mean, invstd};
+
+  const at::Tensor x = input.contiguous();
+  const at::Tensor w = weight.contiguous();
+  const at::Tensor b = bias.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_cpu",
+                                  [&] {
+                                    using acc_t = at::opmath_type<scalar_t>;
+                                    forward_impl<scalar_t, acc_t>(x, w, b, eps, out, mean, invstd);
+                                  });
+  return {out, mean, invstd};
+}
+
+// One row: g = grad_out where the recomputed pre-activation is > 0 (else 0), and x - mean.
+// The restrict pointers tell the compiler that the outputs alias nothing, so that it
+// vectorises the select instead of branching on the random mask.
+template <typename scalar_t, typename acc_t>
+inline void masked_gradient_row(const scalar_t* __restrict__ row, const scalar_t* __restrict__ grow,
+                                const acc_t* __restrict__ mean, const acc_t* __restrict__ scale,
+                                const acc_t* __restrict__ bias, int64_t c,
+                                acc_t* __restrict__ g_out, acc_t* __restrict__ centred_out) {
+  for (int64_t j = 0; j < c; ++j) {
+    const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean[j]);
+    const acc_t pre = bn_add(bn_mul(centred, scale[j]), bias[j]);
+    const acc_t grad = static_cast<acc_t>(grow[j]);
+    g_out[j] = pre > acc_t(0) ? grad : acc_t(0);
+    centred_out[j] = centred;
+  }
+}
+
+template <typename scalar_t, typename acc_t>
+void backward_impl(const at::Tensor& go, const at::Tensor& x, const at::Tensor& weight,
+                   const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd,
+                   at::Tensor& grad_input, at::Tensor& grad_weight, at::Tensor& grad_bias) {
+  const int64_t n = x.size(0);
+  const int64_t c = x.size(1);
+  const scalar_t* x_p = x.data_ptr<scalar_t>();
+  const scalar_t* go_p = go.data_ptr<scalar_t>();
+  const acc_t* w_p = weight.data_ptr<acc_t>();
+  const acc_t* b_p = bias.data_ptr<acc_t>();
+  const acc_t* mean_p = mean.data_ptr<acc_t>();
+  const acc_t* invstd_p = invstd.data_ptr<acc_t>();
+  std::vector<acc_t> scale(c);
+  for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
+
+  // 1. Per chunk: sum of g and of g * (x - mean), in double.
+  const int64_t chunks = chunk_count(n);
+  std::vector<double> part_g(chunks * c), part_gx(chunks * c);
+  at::parallel_for(0, chunks, 1, [&](int64_t k0, int64_t k1) {
+    // One row's g and x - mean: computing them in a loop of their own, then accumulating
+    // in double in another, lets both vectorise (a select on the random ReLU mask, not a
+    // branch that mispredicts half the time).
+    std::vector<acc_t> row_g(c), row_centred(c);
+    for (int64_t k = k0; k < k1; ++k) {
+      double* sg = part_g.data() + k * c;
+      double* sgx = part_gx.data() + k * c;
+      std::fill(sg, sg + c, 0.0);
+      std::fill(sgx, sgx + c, 0.0);
+      const int64_t r0 = k * kChunkRows;
+      const int64_t count = chunk_rows(k, n);
+      for (int64_t i = 0; i < count; ++i) {
+        const scalar_t* row = x_p + (r0 + i) * c;
+        const scalar_t* grow = go_p + (r0 + i) * c;
+        masked_gradient_row(row, grow, mean_p, scale.data(), b_p, c, row_g.data(),
+                            row_centred.data());
+        for (int64_t j = 0; j < c; ++j) {
+          const double g = static_cast<double>(row_g[j]);
+          sg[j] += g;
+          sgx[j] += g * static_cast<double>(row_centred[j]);
+        }
+      }
+    }
+  });
+
+  // Merge in chunk order; the per-channel coefficients of
+  // grad_input = scale * g - shift - slope * (x - mean), with
+  // shift = scale * grad_bias / N and slope = scale * invstd * grad_weight / N.
+  acc_t* gw_p = grad_weight.data_ptr<acc_t>();
+  acc_t* gb_p = grad_bias.data_ptr<acc_t>();
+  std::vector<acc_t> shift(c), slope(c);
+  const double rows = static_cast<double>(n);
+  for (int64_t j = 0; j < c; ++j) {
+    double sg = 0, sgx = 0;
+    for (int64_t k = 0; k < chunks; ++k) {
+      sg += part_g[k * c + j];
+      sgx += part_gx[k * c + j];
+    }
+    const double inv = static_cast<double>(invstd_p[j]);
+    const double gw = sgx * inv;  // sum of g * xhat
+    gb_p[j] = static_cast<acc_t>(sg);
+    gw_p[j] = static_cast<acc_t>(gw);
+    shift[j] = static_cast<acc_t>(static_cast<double>(scale[j]) * sg / rows);
+    slope[j] = static_cast<acc_t>(static_cast<double>(scale[j]) * inv * gw / rows);
+  }
+
+  // 2. grad_input, element-wise.
+  scalar_t* gi_p = grad_input.data_ptr<scalar_t>();
+  at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      const scalar_t* row = x_p + i * c;
+      const scalar_t* grow = go_p + i * c;
+      scalar_t* dst = gi_p + i * c;
+      for (int64_t j = 0; j < c; ++j) {
+        const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
+        const acc_t pre = bn_add(bn_mul(centred, scale[j]), b_p[j]);
+        const acc_t grad = static_cast<acc_t>(grow[j]);
+        const acc_t g = pre > acc_t(0) ? grad : acc_t(0);
+        dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
+      }
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cpu(
+    const at::Tensor& grad_out, const at::Tensor& input, const at::Tensor& weight,
+    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
+  check_batch_norm_relu_backward_args(grad_out, input, weight, bias, mean, invstd);
+  const int64_t n = input.size(0);
+  const int64_t c = input.size(1);
+  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
+  at::Tensor grad_input = at::empty({n, c}, input.options());
+  at::Tensor grad_weight = at::empty({c}, acc);
+  at::Tensor grad_bias = at::empty({c}, acc);
+  if (c == 0) return {grad_input, grad_weight, grad_bias};
+
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor x = input.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_backward_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        backward_impl<scalar_t, acc_t>(go, x, weight.contiguous(), bias.contiguous(),
+                                       mean.contiguous(), invstd.contiguous(), grad_input,
+                                       grad_weight, grad_bias);
+      });
+  return {grad_input, grad_weight, grad_bias};
+}
+
+}  // namespace
+}  // namespace pillar_ext
+
+TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
+  m.impl("batch_norm_relu", &pillar_ext::batch_norm_relu_cpu);
+  m.impl("batch_norm_relu_backward", &pillar_ext::batch_norm_relu_backward_cpu);
+}

@@ -1,0 +1,71 @@
+"""Reference of ``batch_norm_relu`` and its backward, in plain torch."""
+
+from __future__ import annotations
+
+import torch
+
+
+def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """float64 for float64 input, float32 for float16 / bfloat16 / float32 input."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def batch_norm_relu_reference(
+    input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Training-mode BatchNorm over the rows of ``input [N, C]``, then ReLU.
+
+    ``weight`` and ``bias`` are ``[C]`` in the accumulation dtype (see
+    :func:`accumulation_dtype`), as are the returned ``mean`` and
+    ``invstd = 1 / sqrt(biased variance + eps)``; ``out [N, C]`` is in input's dtype,
+    computed in the accumulation dtype and rounded once. The variance is the two-pass one,
+    about the mean (no E[x^2] - E[x]^2 cancellation). The pre-activation is rounded as the
+    kernels round it, ``(x - mean) * (weight * invstd) + bias`` one operation at a time, so
+    that the ReLU mask matches theirs given the same statistics.
+
+    ``out`` is differentiable through torch's autograd (for input, weight and bias, also
+    through the statistics); ``mean`` and ``invstd`` are returned detached, as the op
+    defines them without a gradient.
+    """
+    x = input.to(accumulation_dtype(input.dtype))
+    mean = x.mean(dim=0)
+    centred = x - mean
+    var = centred.square().mean(dim=0)
+    invstd = 1.0 / torch.sqrt(var + eps)
+    pre = centred * (weight * invstd) + bias
+    out = torch.relu(pre).to(input.dtype)
+    return out, mean.detach(), invstd.detach()
+
+
+def batch_norm_relu_backward_reference(
+    grad_out: torch.Tensor,
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    mean: torch.Tensor,
+    invstd: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of ``batch_norm_relu``'s ``out`` for input, weight and bias, given the
+    forward's ``mean`` and ``invstd``: the formula the kernels implement.
+
+    With g = grad_out where the recomputed pre-activation is > 0 (else 0) and
+    xhat = (x - mean) * invstd, all in the accumulation dtype::
+
+        grad_bias   = sum over rows of g
+        grad_weight = sum over rows of g * xhat
+        grad_input  = weight * invstd * (g - grad_bias / N - xhat * grad_weight / N)
+
+    Returns ``(grad_input [N, C] in input's dtype, grad_weight [C], grad_bias [C])``.
+    """
+    acc = mean.dtype
+    x = input.to(acc)
+    g_out = grad_out.to(acc)
+    n = x.shape[0]
+    centred = x - mean
+    pre = centred * (weight * invstd) + bias
+    g = torch.where(pre > 0, g_out, torch.zeros_like(g_out))
+    xhat = centred * invstd
+    grad_bias = g.sum(dim=0)
+    grad_weight = (g * xhat).sum(dim=0)
+    grad_input = weight * invstd * (g - grad_bias / n - xhat * grad_weight / n)
+    return grad_input.to(input.dtype), grad_weight, grad_bias
