@@ -220,10 +220,11 @@ class PillarOD(nn.Module):
         """Compiles the per-point MLPs (:meth:`point_mlps`) in place with ``torch.compile``
         for dynamic point counts; returns ``self``.
 
-        Each is Linear, BatchNorm1d and ReLU over ``[N, C]`` with N new in every frame.
-        Eager, the training step runs their batch norms as torch's channels-last kernels, a
-        few times the memory floor (docs/benchmarks.md). Compiled, the statistics become one
-        reduction and the normalisation and ReLU one pass, forward and backward.
+        Each is Linear, BatchNorm1d and ReLU over ``[N, C]`` with N new in every frame. On
+        CUDA their training batch norm and ReLU are one op already
+        (:func:`pillar_ext.batch_norm_relu`, which the compiled graph keeps whole), so this
+        compiles little more than the products; on the CPU, torch's batch norm and the ReLU
+        are fused by Inductor instead.
 
         Always torch.compile's default mode, never CUDA graphs (``reduce-overhead``): a graph
         is recorded per input shape, and the point count changes every step. Parameter names
@@ -424,9 +425,7 @@ class PillarOD(nn.Module):
         out = nn.functional.linear(pointwise, first.weight[:, self._pointwise_column :], first.bias)
         for view_part in gathered:
             out = out + view_part
-        for layer in list(self.fusion)[1:]:
-            out = layer(out)
-        return out
+        return self.fusion.after_first_linear(out)
 
     def _check_point_mask(self, point_mask: torch.Tensor, points: torch.Tensor, chunk: int | None) -> None:
         if point_mask.shape != (points.shape[0],) or point_mask.dtype != torch.bool:

@@ -4,9 +4,12 @@ and the model-wide BatchNorm settings and weight initialisation."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import nn
+
+import pillar_ext
 
 
 def conv_bn_relu(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
@@ -58,7 +61,15 @@ def upsample(in_channels: int, out_channels: int, factor: int, kernel: int = 0, 
 class PointMLP(nn.Sequential):
     """Shared per-point MLP: ``[N, in] -> [N, out]`` through ``layers`` x (Linear, BN, ReLU).
 
-    This is the PointNet of the paper before the max-pool, which the scatter performs."""
+    This is the PointNet of the paper before the max-pool, which the scatter performs.
+
+    In training on CUDA each BatchNorm1d + ReLU runs as one fused op,
+    :func:`pillar_ext.batch_norm_relu` (:func:`fused_batch_norm_relu`): two passes over the
+    ``[N, C]`` activations forward and two backward, where torch's batch norm and a separate
+    ReLU take seven, the slowest of them its statistics kernel. The modules, their
+    parameters, buffers and state dict are those of the unfused MLP, and so is the result up
+    to float rounding. ``fused_batch_norm``: None (default) fuses on CUDA only; True or False
+    forces it either way (tests; the CPU kernel exists too)."""
 
     def __init__(self, in_channels: int, out_channels: int, layers: int = 1):
         modules = []
@@ -70,14 +81,57 @@ class PointMLP(nn.Sequential):
             ]
         super().__init__(*modules)
         self.out_channels = out_channels
+        self.fused_batch_norm: bool | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # Sequential's forward, written here so that ``Module.compile`` has a frame to trace:
-        # Dynamo skips frames in torch's own files, Sequential.forward among them, so a
-        # compiled Sequential would run eagerly (torch 2.13).
-        for layer in self:
-            x = layer(x)
+        # Written out rather than Sequential's forward, so that ``Module.compile`` has a frame
+        # to trace: Dynamo skips frames in torch's own files, Sequential.forward among them, so
+        # a compiled Sequential would run eagerly (torch 2.13).
+        return self.after_first_linear(self[0](x))
+
+    def after_first_linear(self, x: torch.Tensor) -> torch.Tensor:
+        """The MLP given its first linear layer's output ``x [N, out]`` (the fusion computes
+        that product in parts: :meth:`pillar_od.model.PillarOD._fuse`)."""
+        layers = list(self)
+        for i in range(0, len(layers), 3):
+            linear, norm, relu = layers[i : i + 3]
+            if i > 0:
+                x = linear(x)
+            if self._fuses(cast(nn.BatchNorm1d, norm), x):
+                x = fused_batch_norm_relu(cast(nn.BatchNorm1d, norm), x)
+            else:
+                x = relu(norm(x))
         return x
+
+    def _fuses(self, norm: nn.BatchNorm1d, x: torch.Tensor) -> bool:
+        """Whether ``norm`` + ReLU run as :func:`fused_batch_norm_relu` on ``x``: a training
+        batch norm with batch statistics and an affine transform, on CUDA unless
+        :attr:`fused_batch_norm` says otherwise."""
+        wanted = x.is_cuda if self.fused_batch_norm is None else self.fused_batch_norm
+        uses_batch_statistics = norm.training or norm.running_mean is None
+        return wanted and uses_batch_statistics and norm.weight is not None and norm.bias is not None
+
+
+def fused_batch_norm_relu(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    """``relu(norm(x))`` for a BatchNorm1d ``norm`` that normalises ``x [N, C]`` with its batch
+    statistics, through :func:`pillar_ext.batch_norm_relu`; ``norm``'s running statistics
+    and batch count advance as BatchNorm1d advances them (momentum, or the cumulative
+    average when ``momentum`` is None; the unbiased batch variance)."""
+    out, mean, invstd = pillar_ext.batch_norm_relu(x, norm.weight, norm.bias, eps=norm.eps)
+    if norm.training and norm.track_running_stats and norm.running_mean is not None:
+        with torch.no_grad():
+            assert norm.num_batches_tracked is not None and norm.running_var is not None
+            norm.num_batches_tracked.add_(1)
+            factor: float | torch.Tensor = norm.momentum if norm.momentum is not None else 0.0
+            if norm.momentum is None:  # the weight as a tensor on the device: no read-back
+                factor = norm.num_batches_tracked.to(mean.dtype).reciprocal()
+            # The biased variance back from invstd = 1 / sqrt(var + eps) (the op's saved
+            # statistic, as torch's own batch norm saves it), then made unbiased.
+            n = x.shape[0]
+            variance = (invstd.double().pow(-2) - norm.eps).clamp_min(0) * (n / (n - 1))
+            norm.running_mean.lerp_(mean.to(norm.running_mean.dtype), factor)
+            norm.running_var.lerp_(variance.to(norm.running_var.dtype), factor)
+    return out
 
 
 def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:

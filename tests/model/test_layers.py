@@ -3,6 +3,7 @@ the view CNN's variants, BatchNorm settings, initialisation, the point-wise bran
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -354,3 +355,70 @@ def test_pointwise_branch_reads_the_pointnet_output_in_the_release_layout():
     assert model.pointwise[0].in_features == model.config.pointnet_channels
     ours = PillarOD(tiny_config(None).model)
     assert ours.pointwise[0].in_features == ours.pointnet[0].in_features
+
+
+def _twin_point_mlps(momentum, device="cpu", dtype=torch.float64):
+    """Two PointMLPs with the same state, the first fused, the second not."""
+    torch.manual_seed(3)
+    fused = layers.PointMLP(12, 20, layers=2).to(device, dtype)
+    for module in fused.modules():
+        if isinstance(module, nn.BatchNorm1d):
+            module.momentum = momentum
+            nn.init.uniform_(module.weight, 0.5, 1.5)
+            nn.init.uniform_(module.bias, -0.3, 0.3)
+    plain = copy.deepcopy(fused)
+    fused.fused_batch_norm, plain.fused_batch_norm = True, False
+    return fused, plain
+
+
+@pytest.mark.parametrize("momentum", [0.1, None])
+def test_fused_point_mlp_trains_as_the_unfused_one(momentum):
+    """Batch norm + ReLU fused (pillar_ext.batch_norm_relu): the same outputs, gradients of
+    the input and every parameter, running statistics and batch count over three steps."""
+    fused, plain = _twin_point_mlps(momentum)
+    for step in range(3):
+        x = (torch.randn(300, 12, dtype=torch.float64) * 2 + step).requires_grad_()
+        x_plain = x.detach().clone().requires_grad_()
+        out, out_plain = fused(x), plain(x_plain)
+        torch.testing.assert_close(out, out_plain, rtol=1e-10, atol=1e-10)
+        upstream = torch.randn_like(out)
+        out.backward(upstream)
+        out_plain.backward(upstream)
+        torch.testing.assert_close(x.grad, x_plain.grad, rtol=1e-9, atol=1e-9)
+    for (name, a), (_, b) in zip(fused.named_parameters(), plain.named_parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-9, msg=name)
+    for (name, a), (_, b) in zip(fused.named_buffers(), plain.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+    assert int(fused[1].num_batches_tracked) == 3
+    # Evaluation uses the running statistics, through the modules themselves.
+    fused.eval(), plain.eval()
+    x = torch.randn(50, 12, dtype=torch.float64)
+    torch.testing.assert_close(fused(x), plain(x), rtol=1e-10, atol=1e-10)
+
+
+def test_point_mlp_fuses_by_default_on_cuda_only():
+    mlp = layers.PointMLP(4, 8)
+    norm = mlp[1]
+    assert not mlp._fuses(norm, torch.zeros(3, 8))
+    mlp.fused_batch_norm = True
+    assert mlp._fuses(norm, torch.zeros(3, 8))
+    mlp.eval()
+    assert not mlp._fuses(norm, torch.zeros(3, 8)), "evaluation normalises with the running statistics"
+
+
+@pytest.mark.cuda
+def test_fused_point_mlp_on_cuda_under_bf16_autocast_trains_as_the_unfused_one():
+    fused, plain = _twin_point_mlps(0.1, "cuda", torch.float32)
+    fused.fused_batch_norm = None  # the default: fused on CUDA
+    x = torch.randn(70_000, 12, device="cuda") * 3
+    with torch.autocast("cuda", torch.bfloat16):
+        out, out_plain = fused(x), plain(x)
+    assert out.dtype == out_plain.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), out_plain.float(), rtol=2e-2, atol=2e-2)
+    upstream = torch.randn_like(out)
+    out.backward(upstream)
+    out_plain.backward(upstream)
+    for (name, a), (_, b) in zip(fused.named_parameters(), plain.named_parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=3e-2, atol=3e-2 * b.grad.abs().max().item(), msg=name)
+    for (name, a), (_, b) in zip(fused.named_buffers(), plain.named_buffers()):
+        torch.testing.assert_close(a.float(), b.float(), rtol=1e-3, atol=1e-3, msg=name)
