@@ -16,7 +16,7 @@ import pillar_ext
 from .layers import PointMLP
 from .views import Grid
 
-__all__ = ["CanvasMax", "PointMLP", "gather_from_canvas", "scatter_to_canvas"]
+__all__ = ["OFF_GRID", "CanvasMax", "PointMLP", "gather_from_canvas", "scatter_to_canvas"]
 
 # Devices on which a scatter that needs no gradient keeps no argmax
 # (pillar_ext.scatter_max_values: the same canvas without the 8-byte argmax at every cell
@@ -83,11 +83,21 @@ class CanvasMax:
         return canvas if self.channels_last else canvas.contiguous()
 
 
+# Cell coordinates (column, row) that no bilinear or nearest tap of any grid reaches: where
+# gather_from_canvas sends the points that are not valid.
+OFF_GRID = -4.0
+
+
 def gather_from_canvas(
     canvas: torch.Tensor, coords: torch.Tensor, point_batch: torch.Tensor, valid: torch.Tensor, mode: str
 ) -> torch.Tensor:
     """``[N, C]`` features of ``canvas [B, C, H, W]`` at points' cell coordinates
-    ``coords [N, 2]`` (column first, in the canvas's cells); 0 for points not ``valid``."""
+    ``coords [N, 2]`` (column first, in the canvas's cells); 0 for points not ``valid``
+    (whatever their coordinates, NaN included), which get no gradient either."""
+    # The points that are not valid sample at OFF_GRID, where every neighbour is out of
+    # bounds: the gather writes their zeros itself and its backward skips them. Multiplying
+    # the [N, C] output by the mask instead cost a full read and write of it, forward and
+    # backward: 1.6 ms of a batch-8 training step on an H100 (2026-12-25, docs/benchmarks.md).
+    coords = torch.where(valid[:, None], coords, OFF_GRID)
     # point_batch is valid by construction (collate; PillarOD.forward checks it on the CPU).
-    sampled = pillar_ext.bilinear_gather(canvas, coords, point_batch, mode=mode, check_index=False)
-    return sampled * valid[:, None].to(sampled.dtype)
+    return pillar_ext.bilinear_gather(canvas, coords, point_batch, mode=mode, check_index=False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import pillar_ext
 from pillar_od.config import CONFIG_DIR
 from pillar_od.data.frame import collate
 from pillar_od.model import PillarOD
@@ -302,6 +303,31 @@ def test_the_range_keeps_points_in_either_views_z_range_and_none_between_them():
     points = torch.zeros(len(z), 3 + cfg.model.point_features)
     points[:, 0], points[:, 2] = 1.0, z
     assert model.in_range(points).tolist() == [True, True, False, False, True, True, False]
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "nearest"])
+def test_points_that_are_not_valid_gather_zeros_and_pass_no_gradient(mode):
+    """gather_from_canvas: a valid point gets the op's sample, one that is not gets zeros and
+    gives the canvas no gradient, whatever its coordinates (on the grid, on its border, NaN)."""
+    g = torch.Generator().manual_seed(1)
+    canvas = torch.randn(2, 5, 6, 7, generator=g, dtype=torch.float64).to(memory_format=torch.channels_last)
+    coords = torch.rand(200, 2, generator=g, dtype=torch.float64) * torch.tensor([7.0, 6.0])
+    coords[:5] = torch.tensor([0.0, 0.0], dtype=torch.float64)  # border: taps both in and out
+    coords[5] = float("nan")
+    point_batch = (torch.rand(200, generator=g) < 0.5).long()
+    valid = torch.rand(200, generator=g) < 0.6
+    valid[:6] = False
+    leaf = canvas.clone().requires_grad_()
+    out = gather_from_canvas(leaf, coords, point_batch, valid, mode)
+    grad = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    out.backward(grad)
+    assert torch.equal(out[~valid], torch.zeros_like(out[~valid]))
+    expected = pillar_ext.bilinear_gather(canvas, coords[valid], point_batch[valid], mode=mode)
+    torch.testing.assert_close(out[valid], expected, rtol=0, atol=0)
+    # The gradient is that of the valid points alone.
+    only_valid = canvas.clone().requires_grad_()
+    pillar_ext.bilinear_gather(only_valid, coords[valid], point_batch[valid], mode=mode).backward(grad[valid])
+    torch.testing.assert_close(leaf.grad, only_valid.grad, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("mode", ["bilinear", "nearest"])
