@@ -115,11 +115,13 @@ at::Tensor bilinear_gather_backward_cpu(const at::Tensor& grad_out, const at::Te
   const int64_t points = coords.size(0);
   const auto format = channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
   // (at::zeros would drop the memory format.)
-  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format).zero_();
+  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format);
+  const bool half = grad_out.scalar_type() == at::kHalf || grad_out.scalar_type() == at::kBFloat16;
+  if (points == 0 || grad_grid.numel() == 0 || !half) grad_grid.zero_();
   if (points == 0 || grad_grid.numel() == 0) return grad_grid;
 
-  const bool half = grad_out.scalar_type() == at::kHalf || grad_out.scalar_type() == at::kBFloat16;
-  // Half gradients are summed in float32 and rounded once at the end.
+  // Half gradients are summed in float32 and rounded once at the end (over all of
+  // grad_grid, which therefore needs no zeros of its own).
   at::Tensor acc = half ? at::empty(grid_size, grad_out.options().dtype(at::kFloat), format).zero_()
                         : grad_grid;
   const at::Tensor go = grad_out.contiguous();

@@ -11,8 +11,8 @@
 // Backward: the same threads atomicAdd weight * grad_out into the gradient, laid out like
 // the grid; half gradients are summed in a float32 buffer and rounded once at the end.
 // On sm_90 a channels-last float32 buffer takes 4 channels per atomicAdd (the float4
-// overload); elsewhere one. The float sums are in no fixed order (atomics), so the last
-// bits may vary run to run.
+// overload, with the points of a run on the same cells summed in registers first); elsewhere
+// one. The float sums are in no fixed order (atomics), so the last bits may vary run to run.
 //
 // A point whose batch_index lies outside [0, B) is treated as outside the grid (zeros, no
 // gradient): the kernels never read or write out of bounds. The Python wrapper reports such
@@ -139,6 +139,15 @@ __global__ void gather_backward_kernel(const scalar_t* __restrict__ grad_out,
 // one thread per 4 channels of a point, into a float32 buffer whose channels are contiguous
 // and whose cells start on 4-float boundaries. Built for every target, but launched only on
 // devices of compute capability 9 or newer; below sm_90 the kernel body is empty.
+//
+// Each row of threads walks a span of kBackwardSpan consecutive points and sums, in
+// registers, the contributions of a run of points whose taps are the same cells (same
+// frame, same offsets), issuing the atomics once per run instead of once per point. Points
+// in sensor order share their BEV taps with the point before about 3 times in 4 (a mean run
+// of 4.2 points in the Waymo-like frame; 1.03 in the cylindrical view), and the atomics on
+// one cell from the many points of a pillar are what the kernel waited on.
+constexpr int kBackwardSpan = 16;
+
 template <typename grad_t, typename coord_t, typename index_t>
 __global__ void gather_backward_float4_kernel(const grad_t* __restrict__ grad_out,
                                               const coord_t* __restrict__ coords,
@@ -147,25 +156,59 @@ __global__ void gather_backward_float4_kernel(const grad_t* __restrict__ grad_ou
                                               float* __restrict__ grad_grid) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   const int64_t vectors = g.channels / 4;
-  for (int64_t n = first_row(); n < points; n += row_stride()) {
-    const int64_t b = batch_index[n];
-    if (b < 0 || b >= g.batches) continue;
-    const auto taps = sample_taps<float>(static_cast<float>(coords[2 * n]),
-                                         static_cast<float>(coords[2 * n + 1]), g.height, g.width,
-                                         g.stride_h, g.stride_w, mode);
-    if (!taps.finite || taps.count == 0) continue;
-    float* base = grad_grid + b * g.stride_b;
+  const int64_t spans = (points + kBackwardSpan - 1) / kBackwardSpan;
+  for (int64_t span = first_row(); span < spans; span += row_stride()) {
+    const int64_t begin = span * kBackwardSpan;
+    const int64_t end = begin + kBackwardSpan < points ? begin + kBackwardSpan : points;
     for (int64_t v = threadIdx.x; v < vectors; v += blockDim.x) {
       const int64_t c0 = v * 4;
-      const Pack<grad_t, 4> up = *reinterpret_cast<const Pack<grad_t, 4>*>(grad_out +
-                                                                           n * g.channels + c0);
-      const float4 value = make_float4(static_cast<float>(up.v[0]), static_cast<float>(up.v[1]),
-                                       static_cast<float>(up.v[2]), static_cast<float>(up.v[3]));
-      for (int k = 0; k < taps.count; ++k) {
-        const float w = taps.weight[k];
-        atomicAdd(reinterpret_cast<float4*>(base + taps.offset[k] + c0),
-                  make_float4(w * value.x, w * value.y, w * value.z, w * value.w));
+      // The pending run: its cells (run_base + run_offset[k], k < run_count) and their
+      // sums. The tap loops run to 4 with a guard, unrolled, so that the arrays stay in
+      // registers.
+      float* run_base = nullptr;
+      int run_count = 0;
+      int64_t run_offset[4] = {0, 0, 0, 0};
+      float4 sum[4] = {};
+      for (int64_t n = begin; n < end; ++n) {
+        const int64_t b = batch_index[n];
+        if (b < 0 || b >= g.batches) continue;
+        const auto taps = sample_taps<float>(static_cast<float>(coords[2 * n]),
+                                             static_cast<float>(coords[2 * n + 1]), g.height,
+                                             g.width, g.stride_h, g.stride_w, mode);
+        if (!taps.finite || taps.count == 0) continue;
+        float* base = grad_grid + b * g.stride_b;
+        bool same = base == run_base && taps.count == run_count;
+#pragma unroll
+        for (int k = 0; k < 4; ++k)
+          same = same && (k >= run_count || taps.offset[k] == run_offset[k]);
+        if (!same) {
+#pragma unroll
+          for (int k = 0; k < 4; ++k) {
+            if (k < run_count)
+              atomicAdd(reinterpret_cast<float4*>(run_base + run_offset[k] + c0), sum[k]);
+            run_offset[k] = k < taps.count ? taps.offset[k] : 0;
+            sum[k] = make_float4(0.f, 0.f, 0.f, 0.f);
+          }
+          run_base = base;
+          run_count = taps.count;
+        }
+        const Pack<grad_t, 4> up = *reinterpret_cast<const Pack<grad_t, 4>*>(grad_out +
+                                                                             n * g.channels + c0);
+        const float4 value = make_float4(static_cast<float>(up.v[0]), static_cast<float>(up.v[1]),
+                                         static_cast<float>(up.v[2]), static_cast<float>(up.v[3]));
+#pragma unroll
+        for (int k = 0; k < 4; ++k) {
+          const float w = k < taps.count ? taps.weight[k] : 0.f;
+          sum[k].x += w * value.x;
+          sum[k].y += w * value.y;
+          sum[k].z += w * value.z;
+          sum[k].w += w * value.w;
+        }
       }
+#pragma unroll
+      for (int k = 0; k < 4; ++k)
+        if (k < run_count)
+          atomicAdd(reinterpret_cast<float4*>(run_base + run_offset[k] + c0), sum[k]);
     }
   }
 #endif
@@ -278,10 +321,13 @@ at::Tensor bilinear_gather_backward_cuda(const at::Tensor& grad_out, const at::T
   c10::cuda::CUDAGuard guard(grad_out.device());
   const auto format = channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
   // (at::zeros would drop the memory format.)
-  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format).zero_();
+  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format);
+  const bool half = grad_out.scalar_type() == at::kHalf || grad_out.scalar_type() == at::kBFloat16;
+  if (points == 0 || grad_grid.numel() == 0 || !half) grad_grid.zero_();
   if (points == 0 || grad_grid.numel() == 0) return grad_grid;
 
-  const bool half = grad_out.scalar_type() == at::kHalf || grad_out.scalar_type() == at::kBFloat16;
+  // Half gradients are summed in float32 and copied over grad_grid at the end, so grad_grid
+  // itself needs no zeros then (a canvas-sized fill: 0.16 ms at batch 8 on an H100).
   at::Tensor acc = half ? at::empty(grid_size, grad_out.options().dtype(at::kFloat), format).zero_()
                         : grad_grid;
   const at::Tensor go = grad_out.contiguous();
@@ -297,8 +343,11 @@ at::Tensor bilinear_gather_backward_cuda(const at::Tensor& grad_out, const at::T
                               reinterpret_cast<uintptr_t>(go.data_ptr()) %
                                       (4 * go.element_size()) ==
                                   0;
-  const RowLaunch launch = float4_atomics ? lane_launch(points, channels / 4)
-                                          : row_launch(points, channels);
+  // The float4 kernel's rows are spans of points (see gather_backward_float4_kernel).
+  const RowLaunch launch = float4_atomics
+                               ? lane_launch((points + kBackwardSpan - 1) / kBackwardSpan,
+                                             channels / 4)
+                               : row_launch(points, channels);
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, go.scalar_type(), "bilinear_gather_backward_cuda", [&] {
         using grad_t = scalar_t;

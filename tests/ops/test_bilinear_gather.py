@@ -435,3 +435,45 @@ def test_cuda_vector_kernels_equal_the_strided_ones(dtype, mode, channels):
         rtol=TOLERANCE[dtype]["rtol"] * 4,
         atol=TOLERANCE[dtype]["atol"] * 4 * scale,
     )
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=str)
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_backward_sums_runs_of_points_on_the_same_cells(dtype, mode):
+    # The float4 backward sums a run of consecutive points on the same cells in registers
+    # before its atomics (runs cut at every 16th point, at a change of cell or frame, and
+    # around skipped points). Points here come in runs of 1 to 40 in one cell quadrant, with
+    # frame changes inside runs, points off the grid, NaN positions and out-of-range frames
+    # between them: the gradient must be the CPU kernel's to the precision of the sum.
+    b, c, h, w = 3, 128, 24, 32
+    g = torch.Generator().manual_seed(5)
+    lengths = torch.randint(1, 41, (2_000,), generator=g)
+    starts = spread_coords(lengths.numel(), h, w, margin=0.5)
+    coords = torch.repeat_interleave(starts, lengths, dim=0)
+    n = coords.shape[0]
+    coords += (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.02  # same quadrant, mostly
+    run_frames = torch.randint(0, b, (lengths.numel(),), generator=g)
+    frames = torch.repeat_interleave(run_frames, lengths)
+    flip = torch.rand(n, generator=g) < 0.02
+    frames[flip] = (frames[flip] + 1) % b
+    coords[torch.rand(n, generator=g) < 0.01] = float("nan")
+    coords[torch.rand(n, generator=g) < 0.01] = -7.0
+    frames[torch.rand(n, generator=g) < 0.01] = b  # outside [0, B): no gradient on CUDA
+    coords = coords.float()  # both kernels place the taps from the same float32 positions
+    upstream = torch.randn(n, c, generator=g).to(dtype)
+    keep = frames < b  # the CPU kernel refuses the out-of-range frames: leave them out there
+    grad_cpu = torch.ops.pillar_ext.bilinear_gather_backward(
+        upstream[keep].double(), coords[keep], frames[keep], [b, c, h, w], mode, True
+    )
+    grad_cuda = torch.ops.pillar_ext.bilinear_gather_backward(
+        upstream.cuda(), coords.cuda(), frames.cuda(), [b, c, h, w], mode, True
+    )
+    assert grad_cuda.is_contiguous(memory_format=torch.channels_last) and grad_cuda.dtype == dtype
+    scale = grad_cpu.abs().max().item()
+    torch.testing.assert_close(
+        grad_cuda.cpu().double(),
+        grad_cpu,
+        rtol=TOLERANCE[dtype]["rtol"] * 4,
+        atol=TOLERANCE[dtype]["atol"] * 4 * scale,
+    )
