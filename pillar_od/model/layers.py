@@ -106,10 +106,13 @@ class PointMLP(nn.Sequential):
     def _fuses(self, norm: nn.BatchNorm1d, x: torch.Tensor) -> bool:
         """Whether ``norm`` + ReLU run as :func:`fused_batch_norm_relu` on ``x``: a training
         batch norm with batch statistics and an affine transform, on CUDA unless
-        :attr:`fused_batch_norm` says otherwise."""
+        :attr:`fused_batch_norm` says otherwise. Fewer than 2 rows stay with torch's batch
+        norm, which answers them as it always has (an error for 1 row, an empty output for
+        none), where the op refuses both."""
         wanted = x.is_cuda if self.fused_batch_norm is None else self.fused_batch_norm
         uses_batch_statistics = norm.training or norm.running_mean is None
-        return wanted and uses_batch_statistics and norm.weight is not None and norm.bias is not None
+        affine = norm.weight is not None and norm.bias is not None
+        return wanted and uses_batch_statistics and affine and x.shape[0] >= 2
 
 
 def fused_batch_norm_relu(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:

@@ -402,6 +402,9 @@ def test_point_mlp_fuses_by_default_on_cuda_only():
     assert not mlp._fuses(norm, torch.zeros(3, 8))
     mlp.fused_batch_norm = True
     assert mlp._fuses(norm, torch.zeros(3, 8))
+    assert not mlp._fuses(norm, torch.zeros(1, 8)), "one row stays with torch, which refuses it"
+    with pytest.raises(ValueError, match="more than 1 value per channel"):
+        mlp(torch.zeros(1, 4))
     mlp.eval()
     assert not mlp._fuses(norm, torch.zeros(3, 8)), "evaluation normalises with the running statistics"
 
