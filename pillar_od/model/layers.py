@@ -12,13 +12,54 @@ from torch import nn
 import pillar_ext
 
 
-def conv_bn_relu(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
+def conv_bn_relu(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> LayerBNReLU:
     """A ``kernel x kernel`` convolution (no bias: BN follows), BatchNorm, ReLU."""
-    return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2, bias=False),
-        nn.BatchNorm2d(out_channels),
-        nn.ReLU(inplace=True),
+    return LayerBNReLU(
+        nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2, bias=False), out_channels
     )
+
+
+class LayerBNReLU(nn.Sequential):
+    """``Sequential(layer, BatchNorm2d, ReLU)`` over canvases ``[B, C, H, W]``, with the same
+    children, parameters and state dict as that Sequential; in training on CUDA the batch
+    norm and the ReLU are one op (:func:`batch_norm_relu_2d`). ``fused_batch_norm`` as in
+    :class:`PointMLP`."""
+
+    def __init__(self, layer: nn.Module, out_channels: int):
+        super().__init__(layer, nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+        self.fused_batch_norm: bool | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return batch_norm_relu_2d(cast(nn.BatchNorm2d, self[1]), self[0](x), self.fused_batch_norm)
+
+
+def fuses_batch_norm(norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor, fused: bool | None) -> bool:
+    """Whether ``norm`` + ReLU on ``x`` can run as :func:`fused_batch_norm_relu`: a training
+    batch norm (batch statistics) with an affine transform, on CUDA unless ``fused`` says
+    otherwise, over at least 2 rows (fewer stay with torch's batch norm, which answers them
+    as it always has: an error for 1 row, an empty output for none; the op refuses both)."""
+    wanted = x.is_cuda if fused is None else fused
+    uses_batch_statistics = norm.training or norm.running_mean is None
+    affine = norm.weight is not None and norm.bias is not None
+    rows = x.shape[0] if x.dim() == 2 else x.numel() // max(x.shape[1], 1)
+    return wanted and uses_batch_statistics and affine and rows >= 2
+
+
+def batch_norm_relu_2d(norm: nn.BatchNorm2d, x: torch.Tensor, fused: bool | None = None) -> torch.Tensor:
+    """``relu(norm(x))`` for a canvas ``x [B, C, H, W]``. A channels-last canvas is, in memory,
+    the rows ``[B * H * W, C]`` of :func:`pillar_ext.batch_norm_relu`, so where
+    :func:`fuses_batch_norm` allows it goes through that op as a view, no copy, and comes
+    back channels-last. Why: at the view CNNs' full resolution (``[8, 128, 512, 512]`` bf16,
+    0.54 GB a tensor) the op's forward + backward took 1.29 ms where Inductor's compiled
+    batch norm + ReLU took 1.76 (H200, ``tools/bench_canvas_norm.py``, 2026-12-25,
+    docs/benchmarks.md). Other layouts, evaluation mode and the CPU by default take torch's
+    batch norm and ReLU."""
+    channels_last = x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last)
+    if not (channels_last and fuses_batch_norm(norm, x, fused)):
+        return norm(x).relu_()  # in place, as nn.ReLU(inplace=True): the norm's backward needs only its input
+    b, c, h, w = x.shape
+    rows = fused_batch_norm_relu(norm, x.permute(0, 2, 3, 1).reshape(b * h * w, c))
+    return rows.view(b, h, w, c).permute(0, 3, 1, 2)
 
 
 def upsample(in_channels: int, out_channels: int, factor: int, kernel: int = 0, bn_relu: bool = True) -> nn.Module:
@@ -55,7 +96,7 @@ def upsample(in_channels: int, out_channels: int, factor: int, kernel: int = 0, 
         )
     if not bn_relu:
         return layer
-    return nn.Sequential(layer, nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+    return LayerBNReLU(layer, out_channels)
 
 
 class PointMLP(nn.Sequential):
@@ -87,7 +128,22 @@ class PointMLP(nn.Sequential):
         # Written out rather than Sequential's forward, so that ``Module.compile`` has a frame
         # to trace: Dynamo skips frames in torch's own files, Sequential.forward among them, so
         # a compiled Sequential would run eagerly (torch 2.13).
-        return self.after_first_linear(self[0](x))
+        return self.after_first_linear(self._first_product(x))
+
+    def _first_product(self, x: torch.Tensor) -> torch.Tensor:
+        """The first linear layer. On CUDA an input width that is not a multiple of 8 (the
+        decorated points' 29 features) is padded with zero columns, and the weight with
+        zero columns to match: the same product, but rows of 16-byte multiples, without
+        which cuBLAS takes its unvectorised kernels (``align1``: 1.1 ms of the batch-8
+        training step on an H100, for about 0.1 ms of arithmetic; 2026-12-25,
+        docs/benchmarks.md). The weight's gradient is the padded one's first columns."""
+        linear = cast(nn.Linear, self[0])
+        pad = -linear.in_features % 8
+        if not (x.is_cuda and pad):
+            return linear(x)
+        return nn.functional.linear(
+            nn.functional.pad(x, (0, pad)), nn.functional.pad(linear.weight, (0, pad)), linear.bias
+        )
 
     def after_first_linear(self, x: torch.Tensor) -> torch.Tensor:
         """The MLP given its first linear layer's output ``x [N, out]`` (the fusion computes
@@ -104,21 +160,16 @@ class PointMLP(nn.Sequential):
         return x
 
     def _fuses(self, norm: nn.BatchNorm1d, x: torch.Tensor) -> bool:
-        """Whether ``norm`` + ReLU run as :func:`fused_batch_norm_relu` on ``x``: a training
-        batch norm with batch statistics and an affine transform, on CUDA unless
-        :attr:`fused_batch_norm` says otherwise. Fewer than 2 rows stay with torch's batch
-        norm, which answers them as it always has (an error for 1 row, an empty output for
-        none), where the op refuses both."""
-        wanted = x.is_cuda if self.fused_batch_norm is None else self.fused_batch_norm
-        uses_batch_statistics = norm.training or norm.running_mean is None
-        affine = norm.weight is not None and norm.bias is not None
-        return wanted and uses_batch_statistics and affine and x.shape[0] >= 2
+        """Whether ``norm`` + ReLU run as :func:`fused_batch_norm_relu` on ``x``
+        (:func:`fuses_batch_norm` with :attr:`fused_batch_norm`)."""
+        return fuses_batch_norm(norm, x, self.fused_batch_norm)
 
 
-def fused_batch_norm_relu(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
-    """``relu(norm(x))`` for a BatchNorm1d ``norm`` that normalises ``x [N, C]`` with its batch
-    statistics, through :func:`pillar_ext.batch_norm_relu`; ``norm``'s running statistics
-    and batch count advance as BatchNorm1d advances them (momentum, or the cumulative
+def fused_batch_norm_relu(norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> torch.Tensor:
+    """``relu(norm(x))`` for a batch norm ``norm`` that normalises the rows ``x [N, C]`` with
+    its batch statistics (a BatchNorm1d's input, or a BatchNorm2d's channels-last canvas as
+    rows), through :func:`pillar_ext.batch_norm_relu`; ``norm``'s running statistics and
+    batch count advance as torch's batch norm advances them (momentum, or the cumulative
     average when ``momentum`` is None; the unbiased batch variance)."""
     out, mean, invstd = pillar_ext.batch_norm_relu(x, norm.weight, norm.bias, eps=norm.eps)
     if norm.training and norm.track_running_stats and norm.running_mean is not None:
@@ -135,6 +186,15 @@ def fused_batch_norm_relu(norm: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor
             norm.running_mean.lerp_(mean.to(norm.running_mean.dtype), factor)
             norm.running_var.lerp_(variance.to(norm.running_var.dtype), factor)
     return out
+
+
+def set_fused_batch_norm(module: nn.Module, fused: bool | None) -> None:
+    """Sets ``fused_batch_norm`` (None: CUDA only; True; False) on every module under
+    ``module`` that has one: :class:`PointMLP`, :class:`LayerBNReLU` and the view CNNs'
+    basic blocks."""
+    for m in module.modules():
+        if hasattr(m, "fused_batch_norm"):
+            m.fused_batch_norm = fused
 
 
 def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from ..config import ViewNetConfig
-from .layers import cell_linear, upsample
+from .layers import batch_norm_relu_2d, cell_linear, upsample
 
 
 class BasicBlock(nn.Module):
@@ -31,9 +31,12 @@ class BasicBlock(nn.Module):
             self.shortcut = nn.Sequential(
                 nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels)
             )
+        # The first BN + ReLU as one op in CUDA training (see batch_norm_relu_2d); the second
+        # is followed by the residual sum, which Inductor fuses with it.
+        self.fused_batch_norm: bool | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.relu(self.bn1(self.conv1(x)))
+        y = batch_norm_relu_2d(self.bn1, self.conv1(x), self.fused_batch_norm)
         y = self.bn2(self.conv2(y))
         return self.relu(y + self.shortcut(x))
 

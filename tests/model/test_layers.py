@@ -19,6 +19,7 @@ from pillar_od.model.layers import (
     computes_in_float32_on_cuda,
     init_he_uniform,
     patch_upsample,
+    set_fused_batch_norm,
     upsample,
     uses_patch_product,
 )
@@ -425,3 +426,136 @@ def test_fused_point_mlp_on_cuda_under_bf16_autocast_trains_as_the_unfused_one()
         torch.testing.assert_close(a.grad, b.grad, rtol=3e-2, atol=3e-2 * b.grad.abs().max().item(), msg=name)
     for (name, a), (_, b) in zip(fused.named_buffers(), plain.named_buffers()):
         torch.testing.assert_close(a.float(), b.float(), rtol=1e-3, atol=1e-3, msg=name)
+
+
+def _twin_canvas_nets(device="cpu", dtype=torch.float64):
+    """A view CNN and a backbone, twice with the same state: the first pair with every batch
+    norm + ReLU fused (pillar_ext.batch_norm_relu on the channels-last rows), the second not."""
+    torch.manual_seed(5)
+    nets = nn.ModuleList(
+        [
+            ViewNet(6, ViewNetConfig(channels=8, upsample_channels=8, strides=(1, 2))),
+            PillarBackbone(
+                6,
+                BackboneConfig(
+                    layers=(2, 1), channels=(8, 16), strides=(2, 2), upsample_strides=(1, 2), upsample_channels=(8, 8)
+                ),
+            ),
+        ]
+    ).to(device, dtype, memory_format=torch.channels_last)
+    for module in nets.modules():
+        if isinstance(module, nn.BatchNorm2d):
+            nn.init.uniform_(module.weight, 0.5, 1.5)
+            nn.init.uniform_(module.bias, -0.3, 0.3)
+    plain = copy.deepcopy(nets)
+    set_fused_batch_norm(nets, True)
+    set_fused_batch_norm(plain, False)
+    return nets, plain
+
+
+def test_fused_canvas_batch_norm_trains_as_the_unfused_one():
+    """The canvases' batch norm + ReLU fused: the same outputs, gradients of the input and
+    of every parameter, running statistics and batch counts over two steps, then the same
+    evaluation; and the same state dict keys as the plain Sequentials had."""
+    fused, plain = _twin_canvas_nets()
+    calls = []
+    original = layers.fused_batch_norm_relu
+    try:
+        layers.fused_batch_norm_relu = lambda norm, x: calls.append(x.shape) or original(norm, x)
+        for step in range(2):
+            x = (torch.randn(2, 6, 16, 16, dtype=torch.float64) * 2 + step).contiguous(
+                memory_format=torch.channels_last
+            )
+            x = x.requires_grad_()
+            x_plain = x.detach().clone().requires_grad_()
+            outs = [fused[0](x), fused[1](x)]
+            outs_plain = [plain[0](x_plain), plain[1](x_plain)]
+            for out, out_plain in zip(outs, outs_plain):
+                torch.testing.assert_close(out, out_plain, rtol=1e-10, atol=1e-10)
+            upstream = [torch.randn_like(out) for out in outs]
+            torch.autograd.backward(outs, upstream)
+            torch.autograd.backward(outs_plain, upstream)
+            torch.testing.assert_close(x.grad, x_plain.grad, rtol=1e-9, atol=1e-9)
+    finally:
+        layers.fused_batch_norm_relu = original
+    # Every BasicBlock's first norm, every upsampling's and every backbone convolution's.
+    assert len(calls) == 2 * (2 + 2 + 3 + 2), calls
+    for (name, a), (_, b) in zip(fused.named_parameters(), plain.named_parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-9, msg=name)
+    for (name, a), (_, b) in zip(fused.named_buffers(), plain.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+    fused.eval(), plain.eval()
+    x = torch.randn(1, 6, 16, 16, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(fused[1](x), plain[1](x), rtol=1e-10, atol=1e-10)
+    reference = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1, bias=False), nn.BatchNorm2d(4), nn.ReLU())
+    assert list(layers.conv_bn_relu(3, 4).state_dict()) == list(reference.state_dict())
+
+
+def test_canvas_batch_norm_fuses_only_channels_last_training_canvases():
+    block = layers.conv_bn_relu(3, 4)
+    norm = block[1]
+    cl = torch.zeros(2, 4, 3, 3).contiguous(memory_format=torch.channels_last)
+    assert not layers.fuses_batch_norm(norm, cl, None), "the CPU keeps torch's batch norm by default"
+    assert layers.fuses_batch_norm(norm, cl, True)
+    assert not layers.fuses_batch_norm(norm, torch.zeros(1, 4, 1, 1), True), "one value per channel stays with torch"
+    called = []
+    original = layers.fused_batch_norm_relu
+    try:
+        layers.fused_batch_norm_relu = lambda n, x: called.append(1) or original(n, x)
+        layers.batch_norm_relu_2d(norm, torch.randn(2, 4, 3, 3), fused=True)  # contiguous: not rows
+        assert not called
+        layers.batch_norm_relu_2d(
+            norm, torch.randn(2, 4, 3, 3).contiguous(memory_format=torch.channels_last), fused=True
+        )
+        assert called
+    finally:
+        layers.fused_batch_norm_relu = original
+    norm.eval()
+    assert not layers.fuses_batch_norm(norm, cl, True), "evaluation normalises with the running statistics"
+
+
+@pytest.mark.cuda
+def test_fused_canvas_batch_norm_on_cuda_under_bf16_autocast_and_compile():
+    fused, plain = _twin_canvas_nets("cuda", torch.float32)
+    set_fused_batch_norm(fused, None)  # the default: fused on CUDA
+    compiled = copy.deepcopy(fused)
+    for net in compiled:
+        net.compile(dynamic=False)
+    x = (torch.randn(4, 6, 64, 64, device="cuda") * 3).contiguous(memory_format=torch.channels_last)
+    results = []
+    for nets in (fused, plain, compiled):
+        with torch.autocast("cuda", torch.bfloat16):
+            outs = [net(x) for net in nets]
+        torch.autograd.backward(outs, [torch.ones_like(o) for o in outs])
+        results.append((outs, nets))
+    (outs, nets), (outs_plain, plain_nets) = results[0], results[1]
+    for variant_outs, variant in (results[0], results[2]):
+        for a, b in zip(variant_outs, outs_plain):
+            assert a.dtype == b.dtype == torch.bfloat16
+            # bf16 through several layers: a few elements differ by some units in the last
+            # place (0.03 at values near 4), the mean by far less.
+            torch.testing.assert_close(a.float(), b.float(), rtol=5e-2, atol=0.1)
+            assert (a.float() - b.float()).abs().mean() < 5e-3
+        for (name, a), (_, b) in zip(variant.named_parameters(), plain_nets.named_parameters()):
+            torch.testing.assert_close(a.grad, b.grad, rtol=5e-2, atol=5e-2 * b.grad.abs().max().item(), msg=name)
+        for (name, a), (_, b) in zip(variant.named_buffers(), plain_nets.named_buffers()):
+            torch.testing.assert_close(a.float(), b.float(), rtol=1e-2, atol=1e-2, msg=name)
+
+
+@pytest.mark.cuda
+def test_point_mlp_pads_an_unaligned_width_on_cuda_to_the_same_product():
+    torch.manual_seed(2)
+    mlp = layers.PointMLP(29, 16).cuda()
+    x = torch.randn(1000, 29, device="cuda")
+    weight = mlp[0].weight.detach().clone().requires_grad_()
+    out = mlp._first_product(x)
+    assert out.shape == (1000, 16)
+    expected = x.double() @ weight.double().t()
+    torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-5)
+    upstream = torch.randn_like(out)
+    out.backward(upstream)
+    (x @ weight.t()).backward(upstream)
+    assert mlp[0].weight.grad.shape == (16, 29)
+    torch.testing.assert_close(mlp[0].weight.grad, weight.grad, rtol=1e-5, atol=1e-4)
+    with torch.autocast("cuda", torch.bfloat16):
+        assert mlp._first_product(x).dtype == torch.bfloat16
