@@ -401,6 +401,61 @@ def norm_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
     return cases
 
 
+def canvas_norm_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
+    """batch_norm_relu on canvases: a view CNN's BatchNorm2d + ReLU in training, over a
+    channels-last ``[B, C, H, W]`` bf16 canvas read as its ``[B * H * W, C]`` rows (what
+    :func:`pillar_od.model.layers.batch_norm_relu_2d` does), against the same batch norm +
+    ReLU compiled by Inductor (what the compiled view CNNs ran before), forward + backward.
+
+    The full-resolution canvas of the batch-8 training step (8 x 128 x 512 x 512) and the
+    backbone's (8 x 128 x 256 x 256) at scale 1. The floor as in :func:`norm_cases`."""
+    cases = []
+    side = max(4, round(512 * scale**0.5))
+    for b, c, h, w in ((8, 128, side, side), (8, 128, side // 2, side // 2)):
+        g = torch.Generator().manual_seed(h)
+        shape = (b, c, h, w)
+        cl = torch.channels_last
+        leaves = [
+            (torch.randn(shape, generator=g) * 2 + 1).to(torch.bfloat16).to(device).contiguous(memory_format=cl)
+            for _ in range(sets)
+        ]
+        leaves = [x.requires_grad_() for x in leaves]
+        grads = [
+            torch.randn(shape, generator=g).to(torch.bfloat16).to(device).contiguous(memory_format=cl)
+            for _ in range(sets)
+        ]
+        weight = (torch.rand(c, generator=g) + 0.5).to(device).requires_grad_()
+        bias = (torch.randn(c, generator=g) * 0.1).to(device).requires_grad_()
+
+        def torch_norm(x, w=weight, b=bias):
+            return torch.relu(F.batch_norm(x, None, None, w, b, training=True))
+
+        compiled = torch.compile(torch_norm, dynamic=False)
+
+        def ours(k, leaves=leaves, grads=grads, w=weight, bias=bias, shape=shape):
+            x = leaves[k]
+            n, ch, hh, ww = shape
+            rows, _, _ = pillar_ext.batch_norm_relu(x.permute(0, 2, 3, 1).reshape(n * hh * ww, ch), w, bias)
+            out = rows.view(n, hh, ww, ch).permute(0, 3, 1, 2)
+            return torch.autograd.grad(out, (x, w, bias), grads[k])
+
+        def peer(k, leaves=leaves, grads=grads, w=weight, bias=bias, compiled=compiled):
+            return torch.autograd.grad(compiled(leaves[k]), (leaves[k], w, bias), grads[k])
+
+        element = leaves[0].numel() * leaves[0].element_size()
+        cases.append(
+            Case(
+                "batch_norm_relu canvas fwd+bwd",
+                f"[{b}, {c}, {h}, {w}] bf16 channels-last",
+                ours,
+                peer,
+                "Inductor-compiled batch_norm + relu",
+                5 * element,
+            )
+        )
+    return cases
+
+
 def run(
     device: torch.device,
     scale: float,
@@ -414,7 +469,7 @@ def run(
     """Times every case (or those whose op contains ``only``); ``on_row(row)`` is called as
     each is measured (a step stopped by a time limit still leaves the rows it finished)."""
     rows = []
-    groups = (feature_cases, geometry_cases, norm_cases)
+    groups = (feature_cases, geometry_cases, norm_cases, canvas_norm_cases)
     cases = [case for group in groups for case in group(device, scale, sets)]
     for case in cases:
         if only is not None and only not in case.op:
