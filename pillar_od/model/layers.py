@@ -194,7 +194,7 @@ def set_fused_batch_norm(module: nn.Module, fused: bool | None) -> None:
     basic blocks."""
     for m in module.modules():
         if hasattr(m, "fused_batch_norm"):
-            m.fused_batch_norm = fused
+            setattr(m, "fused_batch_norm", fused)
 
 
 def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:
