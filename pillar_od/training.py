@@ -48,6 +48,7 @@ from .config import Config, ConfigError, apply_overrides, config_from_dict, conf
 from .configtools import merge_overrides
 from .data.build import build_augmentation, build_dataset
 from .data.frame import Batch, collate
+from .data.prefetch import device_prefetch
 from .data.sampling import EpochSampler, TrainingFrames
 from .devices import autocast, autocast_dtype
 from .distributed import (
@@ -699,7 +700,8 @@ def train_loop(run: Run, interrupt: DeferredInterrupt, stop_at_step: int | None)
     while state.step < state.total_steps:
         epoch, offset = divmod(state.step, spe)
         run.data.sampler.set_epoch(epoch, start=offset * tc.batch_size)
-        for batch in run.data.loader:
+        # Each batch is copied to the device while the step before it computes.
+        for batch in device_prefetch(run.data.loader, run.dist.device):
             loss, grad_norm = train_step(state, batch, run.cfg, run.dist.device, run.amp_dtype)
             now = run.clock()
             state.budget.record(state.step, now - last)

@@ -26,6 +26,7 @@ compare two versions of the training code in one job.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import sys
@@ -70,9 +71,14 @@ def training_step(preset: str, args, device: torch.device, variant: tuple[str, l
         batches = [x.pin_memory() for x in batches]
     state = training.build_state(cfg, DistInfo(device=device), 10_000, amp)
     state.model.train()
+    # As the training loop moves batches: one step ahead on a side stream (an older tree,
+    # a baseline, moves each in its step).
+    prefetch = getattr(training, "device_prefetch", None)
+    cycled = (batches[k % len(batches)] for k in itertools.count())
+    ahead = prefetch(cycled, device) if prefetch is not None else cycled
 
     def step(k: int) -> None:
-        training.train_step(state, batches[k % len(batches)], cfg, device, amp)
+        training.train_step(state, next(ahead), cfg, device, amp)
 
     return cfg, amp, frames, step
 
