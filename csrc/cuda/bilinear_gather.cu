@@ -8,11 +8,24 @@
 // order, so they agree bit for bit. The neighbour positions and weights come from
 // bilinear_sampling.h, shared with the CPU.
 //
-// Backward: the same threads atomicAdd weight * grad_out into the gradient, laid out like
-// the grid; half gradients are summed in a float32 buffer and rounded once at the end.
-// On sm_90 a channels-last float32 buffer takes 4 channels per atomicAdd (the float4
-// overload, with the points of a run on the same cells summed in registers first); elsewhere
-// one. The float sums are in no fixed order (atomics), so the last bits may vary run to run.
+// Backward, where the gradient is channels-last and vectorisable (the common case): owner
+// computes. The points are sorted (stably) by their base cell, the top-left tap, so that
+// the points tapping a cell are two contiguous spans of the sorted order (bases in the row
+// above and in the cell's row, each its column and the one to the left); one thread group
+// per cell and 16-byte channel vector sums them in registers and writes the cell once, in
+// the gradient's dtype. The atomic scheme it replaces cost 2.2 ms a call at batch 8 on an
+// H100 (1.27 ms atomics, 0.36 ms zero fill and 0.55 ms float32-to-bf16 copy of a float32
+// buffer); this one needs no atomics, no buffer and no fill (empty cells write their zeros).
+// Every cell sums its points in a fixed order (by base cell, then point index: the sort is
+// stable), so the gradient is the same bit for bit run to run. It equals the atomic one up
+// to that order: the weights are recomputed with sample_taps' float operations.
+//
+// Elsewhere (a contiguous or strided gradient, unaligned channels, more than 2^31 cells or
+// points) the same threads as the forward atomicAdd weight * grad_out into the gradient;
+// half gradients are summed in a float32 buffer and rounded once at the end. On sm_90 a
+// channels-last float32 buffer takes 4 channels per atomicAdd (the float4 overload, with
+// the points of a run on the same cells summed in registers first); elsewhere one. Those
+// sums are in no fixed order (atomics), so their last bits may vary run to run.
 //
 // A point whose batch_index lies outside [0, B) is treated as outside the grid (zeros, no
 // gradient): the kernels never read or write out of bounds. The Python wrapper reports such
@@ -22,14 +35,18 @@
 #include <ATen/OpMathType.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
 #include <ATen/ops/zeros.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cub/cub.cuh>
+#include <limits>
 #include <string>
 #include <type_traits>
 
@@ -214,6 +231,148 @@ __global__ void gather_backward_float4_kernel(const grad_t* __restrict__ grad_ou
 #endif
 }
 
+// The owner-computes backward (see the header): keys, a stable sort, offsets, then cells.
+//
+// A point's key is its base cell in a [B, H + 1, W + 1] block of cells shifted by one, so
+// that base row or column -1 (a point above or left of the first centres, which taps row or
+// column 0) has one: key = (b * (H + 1) + y0 + 1) * (W + 1) + x0 + 1 < K = B * (H + 1) *
+// (W + 1). A point with no tap (outside, a non-finite position, a frame outside [0, B))
+// gets K, sorted past every real key. Cell (i, j) with base key k receives from the bases
+// (i - 1, j - 1), (i - 1, j), (i, j - 1) and (i, j): keys k - W - 2, k - W - 1, k - 1 and
+// k, two spans of consecutive keys.
+
+// The base cell of a point where sample_taps puts its taps (the same float operations, so
+// that a point is found by exactly the cells it taps): the top-left neighbour (bilinear)
+// or the nearest cell. False where it has no tap.
+template <typename acc_t>
+__device__ __forceinline__ bool base_cell(acc_t x, acc_t y, int32_t height, int32_t width,
+                                          SampleMode mode, int32_t& y0, int32_t& x0) {
+  if (!(is_finite_value(x) && is_finite_value(y))) return false;
+  const acc_t ix = x - acc_t(0.5);
+  const acc_t iy = y - acc_t(0.5);
+  if (mode == SampleMode::kNearest) {
+    const acc_t rx = rint(ix), ry = rint(iy);
+    if (!(rx >= acc_t(0) && rx <= acc_t(width - 1) && ry >= acc_t(0) && ry <= acc_t(height - 1)))
+      return false;
+    x0 = static_cast<int32_t>(rx);
+    y0 = static_cast<int32_t>(ry);
+    return true;
+  }
+  if (!(ix >= acc_t(-1) && ix < acc_t(width) && iy >= acc_t(-1) && iy < acc_t(height)))
+    return false;
+  x0 = static_cast<int32_t>(floor(ix));
+  y0 = static_cast<int32_t>(floor(iy));
+  return true;
+}
+
+// keys[n] = the key of point n (K where it has no tap), order[n] = n: the sort's input.
+template <typename acc_t, typename coord_t, typename index_t>
+__global__ void base_key_kernel(const coord_t* __restrict__ coords,
+                                const index_t* __restrict__ batch_index, int32_t points,
+                                SampleMode mode, int32_t batches, int32_t height, int32_t width,
+                                int32_t no_key, int32_t* __restrict__ keys,
+                                int32_t* __restrict__ order) {
+  for (int64_t n = first_row(); n < points; n += row_stride()) {
+    const int64_t b = batch_index[n];
+    int32_t y0 = 0, x0 = 0;
+    const bool tapped = b >= 0 && b < batches &&
+                        base_cell(static_cast<acc_t>(coords[2 * n]),
+                                  static_cast<acc_t>(coords[2 * n + 1]), height, width, mode, y0,
+                                  x0);
+    keys[n] = tapped ? (static_cast<int32_t>(b) * (height + 1) + y0 + 1) * (width + 1) + x0 + 1
+                     : no_key;
+    order[n] = static_cast<int32_t>(n);
+  }
+}
+
+// offsets[k] = the first sorted position whose key is k or more, k in [0, K]: the points of
+// key k are at [offsets[k], offsets[k + 1]). A binary search per key; neighbouring threads
+// search neighbouring keys along the same path, so the reads come from cache.
+__global__ void key_offsets_kernel(const int32_t* __restrict__ sorted_keys, int32_t points,
+                                   int32_t no_key, int32_t* __restrict__ offsets) {
+  for (int64_t k = first_row(); k <= no_key; k += row_stride()) {
+    int32_t lo = 0, hi = points;
+    while (lo < hi) {
+      const int32_t mid = lo + (hi - lo) / 2;
+      if (sorted_keys[mid] < k) {
+        lo = mid + 1;
+      } else {
+        hi = mid;
+      }
+    }
+    offsets[k] = lo;
+  }
+}
+
+// One thread per VEC channels of a cell of a gradient whose cells take VEC-vectors (as in
+// gather_vector_kernel): the sum over the points that tap the cell, in sorted order,
+// written once. A point's weight for this cell is recomputed as sample_taps computes it
+// (column weight times row weight, from tx = ix - floor(ix) and ty): which column and row
+// of the point's four the cell is follows from the span it is found in.
+template <typename grad_t, typename coord_t, int VEC>
+__global__ void gather_backward_cell_kernel(const grad_t* __restrict__ grad_out,
+                                            const coord_t* __restrict__ coords,
+                                            const int32_t* __restrict__ order,
+                                            const int32_t* __restrict__ offsets, SampleMode mode,
+                                            GridView g, grad_t* __restrict__ grad_grid) {
+  using acc_t = at::opmath_type<grad_t>;
+  const int32_t height = static_cast<int32_t>(g.height);
+  const int32_t width = static_cast<int32_t>(g.width);
+  const int64_t cells = g.batches * g.height * g.width;
+  const int64_t vectors = g.channels / VEC;
+  const bool bilinear = mode == SampleMode::kBilinear;
+  for (int64_t row = first_row(); row < cells; row += row_stride()) {
+    const int32_t cell = static_cast<int32_t>(row);
+    const int32_t j = cell % width;
+    const int32_t i = cell / width % height;
+    const int32_t b = cell / width / height;
+    const int32_t key = (b * (height + 1) + i + 1) * (width + 1) + j + 1;
+    // Span s (0: bases in row i - 1, 1: in row i) is [first[s], last[s]); points before
+    // split[s] have their base in column j - 1, so this cell is their right column.
+    int32_t first[2], split[2], last[2];
+    if (bilinear) {
+      first[0] = offsets[key - width - 2];
+      split[0] = offsets[key - width - 1];
+      last[0] = offsets[key - width];
+      first[1] = offsets[key - 1];
+    } else {
+      first[0] = split[0] = last[0] = 0;
+    }
+    split[1] = offsets[key];
+    last[1] = offsets[key + 1];
+    if (!bilinear) first[1] = split[1];
+    grad_t* dst = grad_grid + b * g.stride_b + i * g.stride_h + j * g.stride_w;
+    for (int64_t v = threadIdx.x; v < vectors; v += blockDim.x) {
+      const int64_t c0 = v * VEC;
+      acc_t acc[VEC];
+#pragma unroll
+      for (int c = 0; c < VEC; ++c) acc[c] = acc_t(0);
+#pragma unroll
+      for (int s = 0; s < 2; ++s) {
+        for (int32_t p = first[s]; p < last[s]; ++p) {
+          const int64_t n = order[p];
+          acc_t w = acc_t(1);
+          if (bilinear) {
+            const acc_t ix = static_cast<acc_t>(coords[2 * n]) - acc_t(0.5);
+            const acc_t iy = static_cast<acc_t>(coords[2 * n + 1]) - acc_t(0.5);
+            const acc_t tx = ix - floor(ix);
+            const acc_t ty = iy - floor(iy);
+            w = (p < split[s] ? tx : acc_t(1) - tx) * (s == 0 ? ty : acc_t(1) - ty);
+          }
+          const Pack<grad_t, VEC> up = *reinterpret_cast<const Pack<grad_t, VEC>*>(
+              grad_out + n * g.channels + c0);
+#pragma unroll
+          for (int c = 0; c < VEC; ++c) acc[c] += w * static_cast<acc_t>(up.v[c]);
+        }
+      }
+      Pack<grad_t, VEC> result;
+#pragma unroll
+      for (int c = 0; c < VEC; ++c) result.v[c] = static_cast<grad_t>(acc[c]);
+      *reinterpret_cast<Pack<grad_t, VEC>*>(dst + c0) = result;
+    }
+  }
+}
+
 // A [points, lanes] launch whose lanes (channels or channel vectors) leave the fewest
 // threads idle: 48 vectors (384 bf16 channels) take 16 threads three times rather than 32
 // threads twice with half of them idle the second time.
@@ -310,34 +469,92 @@ at::Tensor bilinear_gather_cuda(const at::Tensor& grid, const at::Tensor& coords
   return out;
 }
 
-at::Tensor bilinear_gather_backward_cuda(const at::Tensor& grad_out, const at::Tensor& coords,
-                                         const at::Tensor& batch_index, at::IntArrayRef grid_size,
-                                         c10::string_view mode_name, bool channels_last) {
-  constexpr const char* op = "bilinear_gather_backward";
-  check_gather_backward_args(grad_out, coords, batch_index, grid_size);
-  const SampleMode mode = parse_sample_mode(mode_name, op);
-  const int64_t points = coords.size(0);
-  const int64_t channels = grid_size[1];
-  c10::cuda::CUDAGuard guard(grad_out.device());
-  const auto format = channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
-  // (at::zeros would drop the memory format.)
-  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format);
-  const bool half = grad_out.scalar_type() == at::kHalf || grad_out.scalar_type() == at::kBFloat16;
-  if (points == 0 || grad_grid.numel() == 0 || !half) grad_grid.zero_();
-  if (points == 0 || grad_grid.numel() == 0) return grad_grid;
+// Whether the owner-computes backward applies: a gradient whose cells take 16-byte vectors
+// (channels-last, as for gather_vector_kernel), grad_out rows on the same boundaries, and
+// the keys (with the one for no tap) and the point indices in int32.
+template <typename grad_t>
+bool owner_computes(const at::Tensor& grad_grid, const at::Tensor& go) {
+  constexpr int kVec = 16 / sizeof(grad_t);
+  const GridView g = view_of(grad_grid);
+  const int64_t keys = g.batches * (g.height + 1) * (g.width + 1);
+  constexpr int64_t kMax = std::numeric_limits<int32_t>::max();
+  return gather_vector_width(grad_grid.data_ptr<grad_t>(), g) == kVec &&
+         reinterpret_cast<uintptr_t>(go.data_ptr()) % 16 == 0 && keys < kMax && go.size(0) <= kMax;
+}
 
+// The owner-computes backward into grad_grid (no zeros needed: every cell is written).
+template <typename grad_t>
+void owner_computes_backward(const at::Tensor& go, const at::Tensor& xy, const at::Tensor& bidx,
+                             SampleMode mode, cudaStream_t stream, at::Tensor& grad_grid) {
+  using acc_t = at::opmath_type<grad_t>;
+  constexpr int kVec = 16 / sizeof(grad_t);
+  const GridView g = view_of(grad_grid);
+  const int32_t points = static_cast<int32_t>(xy.size(0));
+  const int32_t no_key = static_cast<int32_t>(g.batches * (g.height + 1) * (g.width + 1));
+  const auto int32 = go.options().dtype(at::kInt);
+  at::Tensor keys = at::empty({points}, int32);
+  at::Tensor order = at::empty({points}, int32);
+  AT_DISPATCH_FLOATING_TYPES(xy.scalar_type(), "bilinear_gather_backward_cuda_keys", [&] {
+    using coord_t = scalar_t;
+    AT_DISPATCH_INDEX_TYPES(bidx.scalar_type(), "bilinear_gather_backward_cuda_keys_batch", [&] {
+      const RowLaunch launch = row_launch(points, 1);
+      base_key_kernel<acc_t, coord_t, index_t><<<launch.grid, launch.block, 0, stream>>>(
+          xy.data_ptr<coord_t>(), bidx.data_ptr<index_t>(), points, mode,
+          static_cast<int32_t>(g.batches), static_cast<int32_t>(g.height),
+          static_cast<int32_t>(g.width), no_key, keys.data_ptr<int32_t>(),
+          order.data_ptr<int32_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+
+  // Stable: the points of one key keep their index order, which fixes every cell's sum.
+  at::Tensor sorted_keys = at::empty({points}, int32);
+  at::Tensor sorted_order = at::empty({points}, int32);
+  int end_bit = 1;
+  while ((int64_t(1) << end_bit) <= no_key) ++end_bit;
+  size_t temp_bytes = 0;
+  C10_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(
+      nullptr, temp_bytes, keys.data_ptr<int32_t>(), sorted_keys.data_ptr<int32_t>(),
+      order.data_ptr<int32_t>(), sorted_order.data_ptr<int32_t>(), points, 0, end_bit, stream));
+  // (At least a byte: a null temp_storage would make the second call a size query again.)
+  at::Tensor temp = at::empty({static_cast<int64_t>(std::max<size_t>(temp_bytes, 1))},
+                              go.options().dtype(at::kByte));
+  C10_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(
+      temp.data_ptr(), temp_bytes, keys.data_ptr<int32_t>(), sorted_keys.data_ptr<int32_t>(),
+      order.data_ptr<int32_t>(), sorted_order.data_ptr<int32_t>(), points, 0, end_bit, stream));
+
+  at::Tensor offsets = at::empty({int64_t(no_key) + 1}, int32);
+  const RowLaunch key_launch = row_launch(int64_t(no_key) + 1, 1);
+  key_offsets_kernel<<<key_launch.grid, key_launch.block, 0, stream>>>(
+      sorted_keys.data_ptr<int32_t>(), points, no_key, offsets.data_ptr<int32_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+
+  const RowLaunch launch = lane_launch(g.batches * g.height * g.width, g.channels / kVec);
+  AT_DISPATCH_FLOATING_TYPES(xy.scalar_type(), "bilinear_gather_backward_cuda_cells", [&] {
+    using coord_t = scalar_t;
+    gather_backward_cell_kernel<grad_t, coord_t, kVec><<<launch.grid, launch.block, 0, stream>>>(
+        go.data_ptr<grad_t>(), xy.data_ptr<coord_t>(), sorted_order.data_ptr<int32_t>(),
+        offsets.data_ptr<int32_t>(), mode, g, grad_grid.data_ptr<grad_t>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+}
+
+// The atomic backward into grad_grid, summing half gradients in a float32 buffer.
+template <typename grad_t>
+void atomic_backward(const at::Tensor& go, const at::Tensor& xy, const at::Tensor& bidx,
+                     SampleMode mode, cudaStream_t stream, at::Tensor& grad_grid) {
+  using acc_t = at::opmath_type<grad_t>;
+  constexpr bool half = !std::is_same_v<acc_t, grad_t>;
+  const int64_t points = xy.size(0);
+  const int64_t channels = grad_grid.size(1);
   // Half gradients are summed in float32 and copied over grad_grid at the end, so grad_grid
   // itself needs no zeros then (a canvas-sized fill: 0.16 ms at batch 8 on an H100).
-  at::Tensor acc = half ? at::empty(grid_size, grad_out.options().dtype(at::kFloat), format).zero_()
-                        : grad_grid;
-  const at::Tensor go = grad_out.contiguous();
-  const at::Tensor xy = coords.contiguous();
-  const at::Tensor bidx = batch_index.contiguous();
+  at::Tensor acc = half ? at::empty_like(grad_grid, grad_grid.options().dtype(at::kFloat)).zero_()
+                        : grad_grid.zero_();
   const GridView g = view_of(acc);
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   // The float4 atomics: sm_90 and newer, a float32 buffer, and 4-channel vectors in both
   // the buffer and grad_out.
-  const bool float4_atomics = compute_capability_major(grad_out.get_device()) >= 9 &&
+  const bool float4_atomics = compute_capability_major(go.get_device()) >= 9 &&
                               acc.scalar_type() == at::kFloat &&
                               gather_vector_width(acc.data_ptr<float>(), g) >= 4 &&
                               reinterpret_cast<uintptr_t>(go.data_ptr()) %
@@ -348,21 +565,44 @@ at::Tensor bilinear_gather_backward_cuda(const at::Tensor& grad_out, const at::T
                                ? lane_launch((points + kBackwardSpan - 1) / kBackwardSpan,
                                              channels / 4)
                                : row_launch(points, channels);
+  AT_DISPATCH_FLOATING_TYPES(xy.scalar_type(), "bilinear_gather_backward_cuda_coords", [&] {
+    using coord_t = scalar_t;
+    AT_DISPATCH_INDEX_TYPES(bidx.scalar_type(), "bilinear_gather_backward_cuda_batch", [&] {
+      launch_gather_backward<grad_t, coord_t, index_t>(
+          launch, float4_atomics, stream, go.data_ptr<grad_t>(), xy.data_ptr<coord_t>(),
+          bidx.data_ptr<index_t>(), points, mode, g, acc.data_ptr<acc_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  if (half) grad_grid.copy_(acc);
+}
+
+at::Tensor bilinear_gather_backward_cuda(const at::Tensor& grad_out, const at::Tensor& coords,
+                                         const at::Tensor& batch_index, at::IntArrayRef grid_size,
+                                         c10::string_view mode_name, bool channels_last) {
+  constexpr const char* op = "bilinear_gather_backward";
+  check_gather_backward_args(grad_out, coords, batch_index, grid_size);
+  const SampleMode mode = parse_sample_mode(mode_name, op);
+  c10::cuda::CUDAGuard guard(grad_out.device());
+  const auto format = channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
+  // (at::zeros would drop the memory format.)
+  at::Tensor grad_grid = at::empty(grid_size, grad_out.options(), format);
+  if (coords.size(0) == 0 || grad_grid.numel() == 0) {
+    grad_grid.zero_();
+    return grad_grid;
+  }
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor xy = coords.contiguous();
+  const at::Tensor bidx = batch_index.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, go.scalar_type(), "bilinear_gather_backward_cuda", [&] {
-        using grad_t = scalar_t;
-        using acc_t = at::opmath_type<grad_t>;
-        AT_DISPATCH_FLOATING_TYPES(xy.scalar_type(), "bilinear_gather_backward_cuda_coords", [&] {
-          using coord_t = scalar_t;
-          AT_DISPATCH_INDEX_TYPES(bidx.scalar_type(), "bilinear_gather_backward_cuda_batch", [&] {
-            launch_gather_backward<grad_t, coord_t, index_t>(
-                launch, float4_atomics, stream, go.data_ptr<grad_t>(), xy.data_ptr<coord_t>(),
-                bidx.data_ptr<index_t>(), points, mode, g, acc.data_ptr<acc_t>());
-            C10_CUDA_KERNEL_LAUNCH_CHECK();
-          });
-        });
+        if (owner_computes<scalar_t>(grad_grid, go)) {
+          owner_computes_backward<scalar_t>(go, xy, bidx, mode, stream, grad_grid);
+        } else {
+          atomic_backward<scalar_t>(go, xy, bidx, mode, stream, grad_grid);
+        }
       });
-  if (half) grad_grid.copy_(acc);
   return grad_grid;
 }
 

@@ -3,6 +3,7 @@ edge cases, gradients, registration (opcheck), torch.compile, autocast and argum
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -401,12 +402,12 @@ def test_cuda_kernel_treats_a_missing_frame_as_outside():
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("channels", [384, 128, 36])
 def test_cuda_vector_kernels_equal_the_strided_ones(dtype, mode, channels):
-    # A channels-last grid whose channels fill 16-byte vectors takes the vector forward (and,
-    # on sm_90, the float4 atomics of the backward); the same values laid out contiguously,
-    # or one channel into their storage (misaligned), take the one-channel kernels. 36
-    # channels fill no bf16 / fp16 vector: those fall back too. The forward computes each
-    # channel in the same order either way, so it must agree bit for bit; the backward's
-    # sums are in atomic order, so to the precision of the sum.
+    # A channels-last grid whose channels fill 16-byte vectors takes the vector forward (and
+    # the owner-computes backward); the same values laid out contiguously, or one channel
+    # into their storage (misaligned), take the one-channel kernels. 36 channels fill no
+    # bf16 / fp16 vector: those fall back too (to the float4 atomics on sm_90). The forward
+    # computes each channel in the same order either way, so it must agree bit for bit; the
+    # backward's sums are in another order, so to the precision of the sum.
     b, h, w, n = 2, 40, 56, 30_000
     values = make_grid(b, channels + 1, h, w, dtype, "contiguous", "cuda")
     last = values[:, 1:].contiguous(memory_format=torch.channels_last)
@@ -438,15 +439,18 @@ def test_cuda_vector_kernels_equal_the_strided_ones(dtype, mode, channels):
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("channels", [128, 132])
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=str)
 @pytest.mark.parametrize("mode", MODES)
-def test_cuda_backward_sums_runs_of_points_on_the_same_cells(dtype, mode):
+def test_cuda_backward_sums_runs_of_points_on_the_same_cells(dtype, mode, channels):
     # The float4 backward sums a run of consecutive points on the same cells in registers
     # before its atomics (runs cut at every 16th point, at a change of cell or frame, and
     # around skipped points). Points here come in runs of 1 to 40 in one cell quadrant, with
     # frame changes inside runs, points off the grid, NaN positions and out-of-range frames
-    # between them: the gradient must be the CPU kernel's to the precision of the sum.
-    b, c, h, w = 3, 128, 24, 32
+    # between them: the gradient must be the CPU kernel's to the precision of the sum. 132
+    # bf16 channels fill no 8-vector, so they take the float4 atomics on sm_90 (float32 and
+    # 128 channels, the owner-computes backward: same points, another kernel).
+    b, c, h, w = 3, channels, 24, 32
     g = torch.Generator().manual_seed(5)
     lengths = torch.randint(1, 41, (2_000,), generator=g)
     starts = spread_coords(lengths.numel(), h, w, margin=0.5)
@@ -477,3 +481,254 @@ def test_cuda_backward_sums_runs_of_points_on_the_same_cells(dtype, mode):
         rtol=TOLERANCE[dtype]["rtol"] * 4,
         atol=TOLERANCE[dtype]["atol"] * 4 * scale,
     )
+
+
+# The owner-computes CUDA backward: a channels-last gradient whose cells take 16-byte
+# vectors is written cell by cell from the points sorted by base cell (no atomics). The
+# CPU kernel (float64 sums of the same upstream values) is the oracle; it refuses frames
+# outside [0, B), which the CUDA kernel treats as outside the grid, so those points are
+# left out on the CPU side.
+
+
+def backward_cuda_and_cpu(upstream, coords, frames, size, mode, channels_last=True):
+    """The CUDA kernel's gradient (for upstream on any device) and the CPU kernel's, in float64."""
+    keep = ((frames >= 0) & (frames < size[0])).cpu()
+    cpu = torch.ops.pillar_ext.bilinear_gather_backward(
+        upstream.cpu()[keep].double(), coords.cpu()[keep], frames.cpu()[keep], size, mode, channels_last
+    )
+    cuda = torch.ops.pillar_ext.bilinear_gather_backward(
+        upstream.cuda(), coords.cuda(), frames.cuda(), size, mode, channels_last
+    )
+    return cuda, cpu
+
+
+def assert_close_to_the_sum(got, want, dtype):
+    """Equal up to the summation order and one rounding to dtype: at the precision of the sum."""
+    assert got.dtype == dtype and got.shape == want.shape
+    scale = want.abs().max().item()
+    torch.testing.assert_close(
+        got.cpu().double(),
+        want,
+        rtol=TOLERANCE[dtype]["rtol"] * 4,
+        atol=TOLERANCE[dtype]["atol"] * 4 * scale,
+    )
+
+
+def edge_coords(h, w):
+    """Positions on and around every border, cell edge and centre: bases in row and column -1,
+    the last row and column, the outer half-cells (weight 0 or partial), nearest-mode ties."""
+
+    def around(size):
+        return [-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 1.5, size - 1.0, size - 0.5, size - 0.25, size, size + 0.25]
+
+    xs, ys = torch.meshgrid(torch.tensor(around(w)), torch.tensor(around(h)), indexing="ij")
+    return torch.stack([xs.flatten(), ys.flatten()], dim=1)
+
+
+def owner_computes_points(b, h, w, n, g):
+    """n random points over the grid and a margin, then the edge positions in every frame,
+    non-finite, off-grid and far positions, frames outside [0, B), and 2,000 points in one
+    cell (1,000 on one position, 1,000 spread over the cell, over four bases)."""
+    coords = [spread_coords(n, h, w)]
+    frames = [torch.randint(0, b, (n,), generator=g)]
+    edges = edge_coords(h, w)
+    for frame in range(b):
+        coords.append(edges)
+        frames.append(torch.full((edges.shape[0],), frame))
+    odd = torch.tensor(
+        [[float("nan"), 1.0], [1.0, float("nan")], [float("inf"), 2.0], [-4.0, -4.0], [1e30, 1.0], [2.0, -1e30]]
+    )
+    coords.append(odd)
+    frames.append(torch.zeros(odd.shape[0], dtype=torch.long))
+    outside = spread_coords(30, h, w, margin=0)
+    coords.append(outside)
+    frames.append(torch.tensor([b, -1, 1000]).repeat(10))
+    pile = torch.tensor([2.5, 1.5]).expand(1000, 2)
+    spread = torch.tensor([2.0, 1.0]) + torch.rand(1000, 2, generator=g, dtype=torch.float64)
+    coords += [pile, spread]
+    frames += [torch.full((1000,), b - 1), torch.full((1000,), b - 1)]
+    coords, frames = torch.cat(coords), torch.cat(frames)
+    shuffle = torch.randperm(coords.shape[0], generator=g)  # the pile's points are not consecutive
+    return coords[shuffle], frames[shuffle]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("channels", [8, 128, 384])
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_cuda_owner_computes_backward_matches_cpu(dtype, mode, channels):
+    b, h, w = 3, 17, 23
+    g = torch.Generator().manual_seed(channels)
+    coords, frames = owner_computes_points(b, h, w, 10_000, g)
+    coords = coords.to(torch.float64 if dtype == torch.float64 else torch.float32)
+    upstream = torch.randn(coords.shape[0], channels, generator=g).to(dtype)
+    grad, want = backward_cuda_and_cpu(upstream, coords, frames, [b, channels, h, w], mode)
+    assert grad.is_contiguous(memory_format=torch.channels_last)
+    assert want.abs().sum() > 0
+    assert_close_to_the_sum(grad, want, dtype)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("coord_dtype", [torch.float32, torch.float64], ids=str)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_cuda_owner_computes_backward_edges(dtype, coord_dtype, mode):
+    # Only the edge positions (no random ones), in frames given as int32 or int64: every
+    # cell on the border receives from bases -1 and from the last row and column.
+    b, c, h, w = 2, 8, 5, 6
+    edges = edge_coords(h, w)
+    coords = torch.cat([edges, edges, torch.tensor([[float("nan"), 0.5], [-4.0, 2.0]])]).to(coord_dtype)
+    n = coords.shape[0]
+    frames = torch.cat([torch.zeros(edges.shape[0]), torch.ones(edges.shape[0]), torch.tensor([0, 2])]).long()
+    upstream = torch.randn(n, c).to(dtype)
+    for index_dtype in (torch.int64, torch.int32):
+        grad, want = backward_cuda_and_cpu(upstream, coords, frames.to(index_dtype), [b, c, h, w], mode)
+        assert want[:, :, [0, -1]].abs().sum() > 0 and want[:, :, :, [0, -1]].abs().sum() > 0
+        assert_close_to_the_sum(grad, want, dtype)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=str)
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_owner_computes_backward_empty_and_untapped(dtype, mode):
+    b, c, h, w = 2, 16, 4, 5
+    none = torch.ops.pillar_ext.bilinear_gather_backward(
+        torch.zeros(0, c, dtype=dtype, device="cuda"),
+        torch.zeros(0, 2, device="cuda"),
+        torch.zeros(0, dtype=torch.long, device="cuda"),
+        [b, c, h, w],
+        mode,
+        True,
+    )
+    assert none.dtype == dtype and none.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(none.cpu(), torch.zeros(b, c, h, w, dtype=dtype))
+    # Points that tap nothing (off the grid, NaN, frames outside): every key is the no-tap one.
+    coords = torch.tensor([[-4.0, 1.0], [float("nan"), 1.0], [w + 1.0, 2.0], [2.0, 2.0], [2.0, 2.0]])
+    frames = torch.tensor([0, 1, 1, b, -1])
+    upstream = torch.randn(5, c).to(dtype)
+    grad, want = backward_cuda_and_cpu(upstream, coords, frames, [b, c, h, w], mode)
+    assert torch.equal(want, torch.zeros_like(want))
+    assert torch.equal(grad.cpu(), torch.zeros(b, c, h, w, dtype=dtype))
+
+
+def cuda_kernel_names(fn):
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize()
+    return [event.key for event in prof.key_averages()]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize(
+    "dtype, channels, channels_last, misaligned, owner",
+    [
+        (torch.bfloat16, 128, True, False, True),
+        (torch.float64, 2, True, False, True),
+        (torch.bfloat16, 36, True, False, False),  # 36 channels fill no 8-vector
+        (torch.float32, 6, True, False, False),  # nor 6 a 4-vector
+        (torch.bfloat16, 128, False, False, False),  # a contiguous gradient
+        (torch.float32, 128, True, True, False),  # grad_out rows off 16-byte boundaries
+    ],
+    ids=["bf16-128", "f64-2", "bf16-36", "f32-6", "bf16-128-contiguous", "f32-128-misaligned"],
+)
+def test_cuda_backward_takes_owner_computes_only_where_it_applies(dtype, channels, channels_last, misaligned, owner):
+    # Where it does not apply the atomic kernels run; both must give the CPU kernel's sums.
+    b, h, w = 2, 12, 10
+    g = torch.Generator().manual_seed(3)
+    coords, frames = owner_computes_points(b, h, w, 3_000, g)
+    coords = coords.float()
+    n = coords.shape[0]
+    storage = torch.randn(n * channels + 8, generator=g).to(dtype).cuda()
+    upstream = storage[1 : n * channels + 1] if misaligned else storage[: n * channels]
+    upstream = upstream.view(n, channels)
+    assert (upstream.data_ptr() % 16 != 0) == misaligned
+    size = [b, channels, h, w]
+    result = {}
+
+    def call():
+        result["grad"] = torch.ops.pillar_ext.bilinear_gather_backward(
+            upstream, coords.cuda(), frames.cuda(), size, "bilinear", channels_last
+        )
+
+    names = cuda_kernel_names(call)
+    assert any("gather_backward_cell_kernel" in name for name in names) == owner, names
+    _, want = backward_cuda_and_cpu(upstream, coords, frames, size, "bilinear", channels_last)
+    grad = result["grad"]
+    assert grad.is_contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    assert_close_to_the_sum(grad, want, dtype)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32, torch.float64], ids=str)
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_owner_computes_backward_is_deterministic(dtype, mode):
+    # Many points on few cells, in shuffled order: atomics would sum them in varying order;
+    # the sorted (stable) order is fixed, so two calls agree bit for bit.
+    b, c, h, w = 2, 64, 6, 7
+    g = torch.Generator().manual_seed(11)
+    coords = (torch.tensor([3.0, 2.0]) + torch.rand(200_000, 2, generator=g, dtype=torch.float64) * 2).float().cuda()
+    frames = torch.randint(0, b, (200_000,), generator=g).cuda()
+    upstream = torch.randn(200_000, c, generator=g).to(dtype).cuda()
+    args = (coords, frames, [b, c, h, w], mode, True)
+    first = torch.ops.pillar_ext.bilinear_gather_backward(upstream, *args)
+    second = torch.ops.pillar_ext.bilinear_gather_backward(upstream, *args)
+    # (A channels-last grid's bytes: viewed after a contiguous copy, whose last stride is 1.)
+    assert torch.equal(first.contiguous().view(torch.uint8), second.contiguous().view(torch.uint8))
+    _, want = backward_cuda_and_cpu(upstream, *args)
+    assert_close_to_the_sum(first, want, dtype)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_owner_computes_backward_captures_in_a_cuda_graph(mode):
+    # The sort's temporary storage comes from the caching allocator on the current stream
+    # and nothing is read back to the host, so the backward can be captured and replayed.
+    b, c, h, w, n = 2, 32, 20, 24, 5_000
+    coords = spread_coords(n, h, w).float().cuda()
+    frames = torch.randint(0, b, (n,)).cuda()
+    upstream = torch.randn(n, c, device="cuda").to(torch.bfloat16)
+    size = [b, c, h, w]
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):  # warm-up off the capture stream, as torch.cuda.graphs asks
+        torch.ops.pillar_ext.bilinear_gather_backward(upstream, coords, frames, size, mode, True)
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        captured = torch.ops.pillar_ext.bilinear_gather_backward(upstream, coords, frames, size, mode, True)
+    for _ in range(2):  # new points and upstream values in the captured tensors, replayed
+        coords.copy_(spread_coords(n, h, w).float())
+        frames.copy_(torch.randint(0, b, (n,)))
+        upstream.copy_(torch.randn(n, c).to(torch.bfloat16))
+        graph.replay()
+        eager = torch.ops.pillar_ext.bilinear_gather_backward(upstream, coords, frames, size, mode, True)
+        assert torch.equal(captured.contiguous().view(torch.uint8), eager.contiguous().view(torch.uint8))
+        _, want = backward_cuda_and_cpu(upstream, coords, frames, size, mode)
+        assert_close_to_the_sum(captured, want, torch.bfloat16)
+
+
+def waymo_like_frames(b, h, w, points_per_frame, g):
+    """Points of b frames by azimuth, dense near the sensor at the grid's centre and thinning
+    with range (log-uniform from 2 m to 75 m, in 0.32 m cells): Waymo's 150,000 points a
+    frame, hundreds to a pillar near the sensor, most cells far out empty."""
+    coords = []
+    for _ in range(b):
+        azimuth = torch.sort(torch.rand(points_per_frame, generator=g, dtype=torch.float64) * 2 * torch.pi).values
+        log_range = torch.rand(points_per_frame, generator=g, dtype=torch.float64) * math.log(75 / 2)
+        radius = torch.exp(log_range) * (2 / 0.32)
+        coords.append(torch.stack([w / 2 + radius * torch.cos(azimuth), h / 2 + radius * torch.sin(azimuth)], dim=1))
+    return torch.cat(coords).float(), torch.arange(b).repeat_interleave(points_per_frame)
+
+
+@pytest.mark.slow
+@pytest.mark.cuda
+def test_cuda_owner_computes_backward_at_waymo_scale():
+    # Batch 8 on a 512 x 512 canvas with 128 bf16 channels, 1.2M points: the training step's
+    # size (a 22-bit sort, 2.1M keys, pillars of hundreds of points).
+    b, c, h, w = 8, 128, 512, 512
+    g = torch.Generator().manual_seed(8)
+    coords, frames = waymo_like_frames(b, h, w, 150_000, g)
+    upstream = torch.randn(coords.shape[0], c, generator=g).to(torch.bfloat16)
+    grad, want = backward_cuda_and_cpu(upstream, coords, frames, [b, c, h, w], "bilinear")
+    assert grad.is_contiguous(memory_format=torch.channels_last)
+    assert_close_to_the_sum(grad, want, torch.bfloat16)
