@@ -44,6 +44,12 @@ TORCH_LIBRARY(pillar_ext, m) {
   m.def("scatter_max_backward(Tensor grad_out, Tensor argmax, Tensor index) -> Tensor");
   // The same out [S, C] without argmax (inference): not differentiable.
   m.def("scatter_max_values(Tensor src, Tensor index, SymInt num_segments) -> Tensor");
+  // The same out [S, C] and winners [N, C] bool: row i holds its segment's maximum of
+  // channel c (the row scatter_max's argmax names; all False for skipped rows). The
+  // differentiable scatter_max_values: [N, C] bytes of backward state instead of [S, C] int64.
+  m.def("scatter_max_winners(Tensor src, Tensor index, SymInt num_segments) -> (Tensor, Tensor)");
+  // grad_src [N, C]: grad_src[i, c] = grad_out[index[i], c] if winners[i, c] else 0.
+  m.def("scatter_max_winners_backward(Tensor grad_out, Tensor winners, Tensor index) -> Tensor");
 
   // Pillar -> point sampling; mode is "bilinear" or "nearest". out [N, C].
   m.def("bilinear_gather(Tensor grid, Tensor coords, Tensor batch_index, str mode) -> Tensor");

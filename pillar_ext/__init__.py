@@ -4,7 +4,9 @@ Seven ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fak
 ``torch.compile`` and, where differentiable, autograd:
 
 - :func:`scatter_max`: point -> pillar pooling by maximum (with argmax);
-  :func:`scatter_max_values`: the maximum alone, for inference (its own schema op).
+  :func:`scatter_max_values`: the maximum alone (its own schema op; with a gradient, the
+  ``scatter_max_winners`` op, whose backward state is ``[N, C]`` bool rather than an
+  ``[S, C]`` argmax).
 - :func:`bilinear_gather`: pillar -> point sampling (bilinear or nearest).
 - :func:`box_iou_bev`, :func:`box_iou_3d`: rotated-box IoU.
 - :func:`nms_rotated`, :func:`batched_nms_rotated`: greedy rotated NMS (``padded=True``:

@@ -24,6 +24,8 @@ OP_NAMES = (
     "scatter_max",
     "scatter_max_backward",
     "scatter_max_values",
+    "scatter_max_winners",
+    "scatter_max_winners_backward",
     "bilinear_gather",
     "bilinear_gather_backward",
     "box_iou",

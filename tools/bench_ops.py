@@ -158,6 +158,10 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
         out, _ = scatter_max_reference(leaves[k], scenes[k].index, cells)
         return torch.autograd.grad(out, leaves[k], grads_pillar[k])
 
+    def ours_values_bwd(k):
+        out = pillar_ext.scatter_max_values(leaves[k], scenes[k].index, cells, check_index=False)
+        return torch.autograd.grad(out, leaves[k], grads_pillar[k])
+
     def ours_gather_bwd(k):
         out = pillar_ext.bilinear_gather(grid_leaves[k], scenes[k].coords)
         return torch.autograd.grad(out, grid_leaves[k], grads_point[k])
@@ -176,6 +180,9 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
     max_fwd_b = feats_b + index_b + pillars_b
     values_fwd_b = feats_b + index_b + cells * channels * f32  # out only
     max_bwd_b = pillars_b + index_b + feats_b  # grad_out and argmax read, grad_src written
+    # With a gradient scatter_max_values keeps winners [N, C] bool instead of the argmax.
+    winners_b = points * channels
+    values_bwd_b = values_fwd_b + winners_b + cells * channels * f32 + winners_b + index_b + feats_b
     grid_b, coords_b = cells * channels * f32, points * 2 * f32
     gather_fwd_b = grid_b + coords_b + feats_b
     gather_bwd_b = feats_b + coords_b + grid_b  # grad_out read, grad_grid written
@@ -212,6 +219,16 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
         Case("scatter_max_values fwd", size, ours_values, peer_values, "scatter_reduce amax", values_fwd_b),
         Case("scatter_max_values fwd", size, ours_values, ours_max, "our scatter_max (with argmax)", values_fwd_b),
         Case("scatter_max fwd+bwd", size, ours_max_bwd, ref_max_bwd, "our reference", max_fwd_b + max_bwd_b),
+        # Training without the argmax: the winners [N, C] are the backward's state.
+        Case(
+            "scatter_max_values fwd+bwd",
+            size,
+            ours_values_bwd,
+            ours_max_bwd,
+            "our scatter_max fwd+bwd (with argmax)",
+            values_bwd_b,
+        ),
+        *training_canvas_cases(device, scale, sets),
         Case("bilinear_gather fwd", size, ours_gather, peer_gather_fwd, peer_gather_name, gather_fwd_b),
         Case(
             "bilinear_gather fwd+bwd",
@@ -230,6 +247,38 @@ def feature_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
             "our reference",
             gather_fwd_b + gather_bwd_b,
         ),
+    ]
+
+
+def training_canvas_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
+    """The scatter of the batch-8 training step, forward + backward in bf16: 1.2M points,
+    C = 128, as many cells as 8 x 512 x 512 (one square grid; pillar_scene fills a tenth of
+    them, the real step about a twentieth): scatter_max_values (winners [N, C] bool kept for
+    the backward) against scatter_max (int64 argmax [S, C])."""
+    channels, bf16 = 128, 2
+    points = max(1, round(1_200_000 * scale))
+    side = max(2, round(512 * (8 * scale) ** 0.5))
+    cells = side * side
+    scenes = [pillar_scene(device, points, channels, side, dtype=torch.bfloat16, seed=k) for k in range(sets)]
+    leaves = [s.feats.clone().requires_grad_() for s in scenes]
+    grads = [torch.randn(cells, channels, device=device, dtype=torch.bfloat16) for _ in range(sets)]
+
+    def ours(k):
+        out = pillar_ext.scatter_max_values(leaves[k], scenes[k].index, cells, check_index=False)
+        return torch.autograd.grad(out, leaves[k], grads[k])
+
+    def with_argmax(k):
+        out, _ = pillar_ext.scatter_max(leaves[k], scenes[k].index, cells, check_index=False)
+        return torch.autograd.grad(out, leaves[k], grads[k])
+
+    feats_b, index_b = points * channels * bf16, points * 8
+    canvas_b, winners_b = cells * channels * bf16, points * channels
+    # Forward: feats, index read, out and winners written; backward: grad_out, winners and
+    # index read, grad_src written.
+    floor_b = 2 * (feats_b + index_b + canvas_b + winners_b)
+    size = f"N={points:,} C={channels} {cells:,} cells bf16"
+    return [
+        Case("scatter_max_values fwd+bwd", size, ours, with_argmax, "our scatter_max fwd+bwd (with argmax)", floor_b)
     ]
 
 

@@ -1,5 +1,7 @@
 // scatter_max on the CPU: per-segment, per-channel maximum with the winning row;
-// scatter_max_values: the same maximum without the row (inference: no argmax to write).
+// scatter_max_values: the same maximum without the row (inference: no argmax to write);
+// scatter_max_winners: the maximum and, per source row, whether it won ([N, C] bool, the
+// backward state of a differentiable scatter_max_values).
 //
 // Forward: a counting sort groups the rows by segment (CSR: segment s owns
 // order[start[s] .. start[s + 1]) with its rows in increasing order), then segments are
@@ -7,13 +9,19 @@
 // written by one thread, once; ties keep the earlier row, so the lowest index wins and the
 // result does not depend on the number of threads.
 //
-// Backward: a gather, parallel over rows: grad_src[i, c] = grad_out[s, c] where
-// argmax[s, c] == i (s = index[i]), else 0. No atomics, deterministic.
+// scatter_max_winners runs scatter_max's loop with the argmax of one segment in a per-task
+// scratch row, then marks winners[argmax[c], c]: segments own disjoint rows, so no two
+// tasks write the same byte.
+//
+// Backwards: gathers, parallel over rows: grad_src[i, c] = grad_out[s, c] where
+// argmax[s, c] == i (s = index[i]), or where winners[i, c]; else 0. No atomics,
+// deterministic.
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
 #include <cmath>
@@ -92,11 +100,15 @@ void segment_max(const scalar_t* src, int64_t channels, const int64_t* rows, int
   }
 }
 
-// Both forwards: group the rows by segment, then one segment_max per segment in parallel.
-// argmax is written only when kArgmax.
-template <bool kArgmax>
+// What a forward writes beside out.
+enum class Keep { kValues, kArgmax, kWinners };
+
+// The three forwards: group the rows by segment, then one segment_max per segment in
+// parallel. argmax [S, C] is written only for Keep::kArgmax, winners [N, C] (zeroed by the
+// caller) only for Keep::kWinners.
+template <Keep kKeep>
 void scatter_max_into(const at::Tensor& src, const at::Tensor& index, int64_t num_segments,
-                      at::Tensor& out, int64_t* argmax) {
+                      at::Tensor& out, int64_t* argmax, bool* winners) {
   const int64_t rows = src.size(0);
   const int64_t channels = src.size(1);
   // Grouping also checks every index, so it runs even when the outputs are empty.
@@ -113,9 +125,20 @@ void scatter_max_into(const at::Tensor& src, const at::Tensor& index, int64_t nu
         const scalar_t* src_p = src_c.data_ptr<scalar_t>();
         scalar_t* out_p = out.data_ptr<scalar_t>();
         at::parallel_for(0, num_segments, grain_rows(channels), [&](int64_t s0, int64_t s1) {
+          std::vector<int64_t> scratch(kKeep == Keep::kWinners ? channels : 0);
           for (int64_t s = s0; s < s1; ++s) {
-            segment_max<kArgmax>(src_p, channels, order.data() + start[s], start[s + 1] - start[s],
-                                 out_p + s * channels, kArgmax ? argmax + s * channels : nullptr);
+            const int64_t* rows_p = order.data() + start[s];
+            const int64_t count = start[s + 1] - start[s];
+            scalar_t* out_s = out_p + s * channels;
+            if constexpr (kKeep == Keep::kValues) {
+              segment_max<false>(src_p, channels, rows_p, count, out_s, nullptr);
+            } else if constexpr (kKeep == Keep::kArgmax) {
+              segment_max<true>(src_p, channels, rows_p, count, out_s, argmax + s * channels);
+            } else {
+              segment_max<true>(src_p, channels, rows_p, count, out_s, scratch.data());
+              if (count == 0) continue;  // an empty segment has no winner
+              for (int64_t c = 0; c < channels; ++c) winners[scratch[c] * channels + c] = true;
+            }
           }
         });
       });
@@ -126,7 +149,8 @@ std::tuple<at::Tensor, at::Tensor> scatter_max_cpu(const at::Tensor& src, const 
   check_scatter_max_args(src, index, num_segments, "scatter_max");
   at::Tensor out = at::empty({num_segments, src.size(1)}, src.options());
   at::Tensor argmax = at::empty({num_segments, src.size(1)}, src.options().dtype(at::kLong));
-  scatter_max_into<true>(src, index, num_segments, out, argmax.data_ptr<int64_t>());
+  scatter_max_into<Keep::kArgmax>(src, index, num_segments, out, argmax.data_ptr<int64_t>(),
+                                  nullptr);
   return {out, argmax};
 }
 
@@ -134,8 +158,19 @@ at::Tensor scatter_max_values_cpu(const at::Tensor& src, const at::Tensor& index
                                   int64_t num_segments) {
   check_scatter_max_args(src, index, num_segments, "scatter_max_values");
   at::Tensor out = at::empty({num_segments, src.size(1)}, src.options());
-  scatter_max_into<false>(src, index, num_segments, out, nullptr);
+  scatter_max_into<Keep::kValues>(src, index, num_segments, out, nullptr, nullptr);
   return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> scatter_max_winners_cpu(const at::Tensor& src,
+                                                           const at::Tensor& index,
+                                                           int64_t num_segments) {
+  check_scatter_max_args(src, index, num_segments, "scatter_max_winners");
+  at::Tensor out = at::empty({num_segments, src.size(1)}, src.options());
+  at::Tensor winners = at::zeros({src.size(0), src.size(1)}, src.options().dtype(at::kBool));
+  scatter_max_into<Keep::kWinners>(src, index, num_segments, out, nullptr,
+                                   winners.data_ptr<bool>());
+  return {out, winners};
 }
 
 at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax,
@@ -175,6 +210,45 @@ at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor
   return grad_src;
 }
 
+at::Tensor scatter_max_winners_backward_cpu(const at::Tensor& grad_out, const at::Tensor& winners,
+                                            const at::Tensor& index) {
+  check_scatter_max_winners_backward_args(grad_out, winners, index);
+  const int64_t rows = index.size(0);
+  const int64_t segments = grad_out.size(0);
+  const int64_t channels = grad_out.size(1);
+  at::Tensor grad_src = at::empty({rows, channels}, grad_out.options());
+  if (rows == 0 || channels == 0) return grad_src;
+
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor won = winners.contiguous();
+  const at::Tensor idx = index.contiguous();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_winners_backward_cpu_index", [&] {
+    const index_t* idx_p = idx.data_ptr<index_t>();
+    AT_DISPATCH_FLOATING_TYPES_AND2(
+        at::kHalf, at::kBFloat16, go.scalar_type(), "scatter_max_winners_backward_cpu", [&] {
+          const scalar_t* go_p = go.data_ptr<scalar_t>();
+          const bool* won_p = won.data_ptr<bool>();
+          scalar_t* gs_p = grad_src.data_ptr<scalar_t>();
+          at::parallel_for(0, rows, grain_rows(channels), [&](int64_t i0, int64_t i1) {
+            for (int64_t i = i0; i < i1; ++i) {
+              const int64_t s = idx_p[i];
+              scalar_t* dst = gs_p + i * channels;
+              // A skipped row gets no gradient (its winners are all False anyway, but the
+              // segment is not read: s may be out of range).
+              if (s < 0 || s >= segments) {
+                for (int64_t c = 0; c < channels; ++c) dst[c] = scalar_t(0);
+                continue;
+              }
+              const bool* w = won_p + i * channels;
+              const scalar_t* g = go_p + s * channels;
+              for (int64_t c = 0; c < channels; ++c) dst[c] = w[c] ? g[c] : scalar_t(0);
+            }
+          });
+        });
+  });
+  return grad_src;
+}
+
 }  // namespace
 }  // namespace pillar_ext
 
@@ -182,4 +256,6 @@ TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
   m.impl("scatter_max", &pillar_ext::scatter_max_cpu);
   m.impl("scatter_max_values", &pillar_ext::scatter_max_values_cpu);
   m.impl("scatter_max_backward", &pillar_ext::scatter_max_backward_cpu);
+  m.impl("scatter_max_winners", &pillar_ext::scatter_max_winners_cpu);
+  m.impl("scatter_max_winners_backward", &pillar_ext::scatter_max_winners_backward_cpu);
 }

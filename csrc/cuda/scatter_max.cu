@@ -1,5 +1,7 @@
 // scatter_max on CUDA: per-segment, per-channel maximum with the winning row;
-// scatter_max_values: the same maximum without the row (inference).
+// scatter_max_values: the same maximum without the row (inference);
+// scatter_max_winners: the maximum and winners [N, C] bool, true where a source row holds its
+// segment's maximum (the backward state of a differentiable scatter_max_values).
 //
 // float16 / bfloat16 / float32: rows sorted by segment, then reduced without atomics on the
 // output. Each (row i, channel c) is compared by the key
@@ -11,7 +13,8 @@
 //   2. ends = inclusive cumsum of counts (segment s owns sorted slots [ends[s-1], ends[s]))
 //   3. every valid row takes a slot of its segment (an atomic decrement of its count):
 //      sorted_row[slot] = i, sorted_seg[slot] = s. The order within a segment is arbitrary.
-//   4. out = 0 and argmax = -1 everywhere (dense fills, the only full-canvas traffic)
+//   4. out = 0 and argmax = -1 everywhere (dense fills, the only full-canvas traffic;
+//      scatter_max_winners fills winners [N, C] with false instead of argmax)
 //   5. the sorted slots are cut into chunks of kChunk rows, one thread group each, one
 //      thread per vector of channels. A group keeps the running key of its current segment
 //      and writes it out when the segment changes: straight into out / argmax when the
@@ -19,6 +22,10 @@
 //      order_key << 32 | (0xFFFFFFFF - row) into spill[the chunk where the segment starts].
 //   6. one group per chunk decodes the spill of the segment that starts in it and runs on
 //      past its end.
+// Where scatter_max writes argmax[s, c] = row (steps 5 and 6), scatter_max_winners writes
+// winners[row, c] = true: the same row, so the same winner, in a buffer of N bytes a channel
+// rather than S int64s (at batch 8 on 512 x 512, N = 1.2M points against S = 2.1M cells:
+// 150 MB against 2.1 GB at C = 128); scatter_max_values keeps neither, nor the row.
 // Every chunk holds kChunk rows, so a pillar of a thousand points costs no more than a
 // thousand pillars of one (the work is balanced by rows, not segments). Before (until
 // 2026-12-24) an 8-byte key was written and decoded at every canvas cell and channel:
@@ -28,13 +35,15 @@
 // zero-initialised), then rows equal to the maximum take atomicMin of their row into argmax
 // (initialised to -1, the largest unsigned value), then out is decoded. (A 64-bit key leaves
 // no room for the row; float64 is for gradcheck and tests, not speed.) scatter_max_values
-// of float64 runs it and drops the argmax.
+// of float64 runs it and drops the argmax; scatter_max_winners marks the rows it names.
 //
 // Rows with a negative index, or an index >= num_segments, are skipped: the kernels never
 // write out of bounds (the Python wrapper reports such indices before launching).
 //
 // Backward: a gather, grad_src[i, c] = argmax[s, c] == i ? grad_out[s, c] : 0 with
-// s = index[i]; no atomics, no zero-fill, deterministic.
+// s = index[i]; no atomics, no zero-fill, deterministic. The winners' backward is the same
+// gather with winners[i, c] for the test, read in vectors beside grad_src's row, and reads
+// grad_out only where a vector holds a winner.
 
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -121,20 +130,26 @@ __global__ void sort_rows_kernel(const index_t* __restrict__ index, int64_t rows
   }
 }
 
+// What a forward keeps beside out: nothing (scatter_max_values), argmax [S, C]
+// (scatter_max) or winners [N, C] (scatter_max_winners).
+enum class Keep { kValues, kArgmax, kWinners };
+
 // The first sorted slot of segment s (its end is ends[s]).
 __device__ __forceinline__ int64_t segment_begin(const int64_t* ends, int64_t s) {
   return s == 0 ? 0 : ends[s - 1];
 }
 
-// Step 5. One thread group per chunk, one thread per VEC channels; argmax null for
-// scatter_max_values (then spill keys carry no row).
-template <typename scalar_t, int VEC>
+// Step 5. One thread group per chunk, one thread per VEC channels. For Keep::kValues the
+// rows are not tracked and spill keys carry no row.
+template <typename scalar_t, int VEC, Keep kKeep>
 __global__ void chunk_max_kernel(const scalar_t* __restrict__ src,
                                  const int64_t* __restrict__ sorted_row,
                                  const int64_t* __restrict__ sorted_seg,
                                  const int64_t* __restrict__ ends, int64_t segments,
                                  int64_t channels, int64_t chunks, u64* __restrict__ spill,
-                                 scalar_t* __restrict__ out, int64_t* __restrict__ argmax) {
+                                 scalar_t* __restrict__ out, int64_t* __restrict__ argmax,
+                                 bool* __restrict__ winners) {
+  constexpr bool kRows = kKeep != Keep::kValues;
   const int64_t total = ends[segments - 1];  // valid rows
   const int64_t vectors = channels / VEC;
   for (int64_t chunk = first_row(); chunk < chunks; chunk += row_stride()) {
@@ -157,14 +172,15 @@ __global__ void chunk_max_kernel(const scalar_t* __restrict__ src,
 #pragma unroll
           for (int j = 0; j < VEC; ++j) {
             values.v[j] = static_cast<scalar_t>(from_order_key(key[j]));
-            if (argmax != nullptr) argmax[at + j] = row[j];
+            if constexpr (kKeep == Keep::kArgmax) argmax[at + j] = row[j];
+            if constexpr (kKeep == Keep::kWinners) winners[row[j] * channels + c0 + j] = true;
           }
           *reinterpret_cast<Pack<scalar_t, VEC>*>(out + at) = values;
         } else {
           u64* dst = spill + (first / kChunk) * channels + c0;
 #pragma unroll
           for (int j = 0; j < VEC; ++j) {
-            const u64 tag = argmax != nullptr ? u64(kRowTagMax - static_cast<u32>(row[j])) : 0;
+            const u64 tag = kRows ? u64(kRowTagMax - static_cast<u32>(row[j])) : 0;
             atomicMax(dst + j, (static_cast<u64>(key[j]) << 32) | tag);
           }
         }
@@ -191,7 +207,7 @@ __global__ void chunk_max_kernel(const scalar_t* __restrict__ src,
 #pragma unroll
         for (int j = 0; j < VEC; ++j) {
           const u32 kj = order_key(static_cast<float>(values.v[j]));
-          if (kj > key[j] || (kj == key[j] && r < row[j])) {
+          if (kj > key[j] || (kRows && kj == key[j] && r < row[j])) {
             key[j] = kj;
             row[j] = r;
           }
@@ -204,11 +220,12 @@ __global__ void chunk_max_kernel(const scalar_t* __restrict__ src,
 
 // Step 6: the segment that starts in a chunk and runs past its end (at most one: the
 // chunk's last) takes its maximum from the chunk's spill.
-template <typename scalar_t>
+template <typename scalar_t, Keep kKeep>
 __global__ void decode_spill_kernel(const int64_t* __restrict__ sorted_seg,
                                     const int64_t* __restrict__ ends, int64_t segments,
                                     int64_t channels, int64_t chunks, const u64* __restrict__ spill,
-                                    scalar_t* __restrict__ out, int64_t* __restrict__ argmax) {
+                                    scalar_t* __restrict__ out, int64_t* __restrict__ argmax,
+                                    bool* __restrict__ winners) {
   const int64_t total = ends[segments - 1];
   for (int64_t chunk = first_row(); chunk < chunks; chunk += row_stride()) {
     const int64_t begin = chunk * kChunk;
@@ -220,8 +237,9 @@ __global__ void decode_spill_kernel(const int64_t* __restrict__ sorted_seg,
     for (int64_t c = threadIdx.x; c < channels; c += blockDim.x) {
       const u64 key = spill[chunk * channels + c];
       out[s * channels + c] = static_cast<scalar_t>(from_order_key(static_cast<u32>(key >> 32)));
-      if (argmax != nullptr)
-        argmax[s * channels + c] = static_cast<int64_t>(kRowTagMax - static_cast<u32>(key));
+      const int64_t row = static_cast<int64_t>(kRowTagMax - static_cast<u32>(key));
+      if constexpr (kKeep == Keep::kArgmax) argmax[s * channels + c] = row;
+      if constexpr (kKeep == Keep::kWinners) winners[row * channels + c] = true;
     }
   }
 }
@@ -263,6 +281,16 @@ __global__ void decode_f64_kernel(int64_t count, u64* __restrict__ best) {
   }
 }
 
+// float64's winners: the rows its argmax names (argmax [S, C], -1 where empty).
+__global__ void winners_from_argmax_kernel(const int64_t* __restrict__ argmax, int64_t count,
+                                           int64_t channels, bool* __restrict__ winners) {
+  for (int64_t k = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x; k < count;
+       k += static_cast<int64_t>(gridDim.x) * blockDim.x) {
+    const int64_t row = argmax[k];
+    if (row >= 0) winners[row * channels + k % channels] = true;
+  }
+}
+
 template <typename scalar_t, typename index_t>
 __global__ void scatter_max_backward_kernel(const scalar_t* __restrict__ grad_out,
                                             const int64_t* __restrict__ argmax,
@@ -277,6 +305,58 @@ __global__ void scatter_max_backward_kernel(const scalar_t* __restrict__ grad_ou
       scalar_t g = scalar_t(0);
       if (valid && argmax[s * channels + c] == i) g = grad_out[s * channels + c];
       dst[c] = g;
+    }
+  }
+}
+
+// VEC winner bytes read as one unsigned integer (byte j is channel c0 + j).
+template <int VEC>
+struct WinnerBits;
+template <>
+struct WinnerBits<1> {
+  using type = uint8_t;
+};
+template <>
+struct WinnerBits<2> {
+  using type = uint16_t;
+};
+template <>
+struct WinnerBits<4> {
+  using type = uint32_t;
+};
+template <>
+struct WinnerBits<8> {
+  using type = uint64_t;
+};
+
+// grad_src[i, c] = winners[i, c] ? grad_out[index[i], c] : 0, VEC channels a thread: one
+// load of VEC winner bytes, grad_out's vector read only when one of them is set (a pillar of
+// k points has one winner per channel among them), one store.
+template <typename scalar_t, typename index_t, int VEC>
+__global__ void scatter_max_winners_backward_kernel(const scalar_t* __restrict__ grad_out,
+                                                    const bool* __restrict__ winners,
+                                                    const index_t* __restrict__ index, int64_t rows,
+                                                    int64_t channels, int64_t segments,
+                                                    scalar_t* __restrict__ grad_src) {
+  using bits_t = typename WinnerBits<VEC>::type;
+  const int64_t vectors = channels / VEC;
+  for (int64_t i = first_row(); i < rows; i += row_stride()) {
+    const int64_t s = index[i];
+    const bool valid = s >= 0 && s < segments;
+    for (int64_t g = threadIdx.x; g < vectors; g += blockDim.x) {
+      const int64_t c0 = g * VEC;
+      Pack<scalar_t, VEC> values;
+#pragma unroll
+      for (int j = 0; j < VEC; ++j) values.v[j] = scalar_t(0);
+      const bits_t won = valid ? *reinterpret_cast<const bits_t*>(winners + i * channels + c0) : 0;
+      if (won != 0) {
+        const Pack<scalar_t, VEC> upstream = *reinterpret_cast<const Pack<scalar_t, VEC>*>(
+            grad_out + s * channels + c0);
+#pragma unroll
+        for (int j = 0; j < VEC; ++j)
+          if ((won >> (8 * j)) & 0xFF) values.v[j] = upstream.v[j];
+      }
+      *reinterpret_cast<Pack<scalar_t, VEC>*>(grad_src + i * channels + c0) = values;
     }
   }
 }
@@ -303,12 +383,19 @@ int vector_width(const scalar_t* src, int64_t channels) {
   return vec;
 }
 
-// Steps 1-3 and 5-6 of the sorted path (the caller has filled out with 0 and argmax, when
-// given, with -1). src contiguous [rows, channels], rows >= 1, segments >= 1.
-template <typename scalar_t, typename index_t>
+// Halves vec until p, an array of elements of `bytes` bytes, is aligned to vec of them.
+int aligned_width(int vec, const void* p, int bytes) {
+  while (vec > 1 && reinterpret_cast<uintptr_t>(p) % (vec * bytes) != 0) vec /= 2;
+  return vec;
+}
+
+// Steps 1-3 and 5-6 of the sorted path (the caller has filled out with 0, argmax with -1
+// for Keep::kArgmax, winners with false for Keep::kWinners). src contiguous
+// [rows, channels], rows >= 1, segments >= 1.
+template <typename scalar_t, typename index_t, Keep kKeep>
 void sorted_segment_max(const scalar_t* src, const index_t* index, int64_t rows, int64_t channels,
                         int64_t segments, const at::TensorOptions& options, scalar_t* out,
-                        int64_t* argmax, cudaStream_t stream) {
+                        int64_t* argmax, bool* winners, cudaStream_t stream) {
   const at::TensorOptions as_long = options.dtype(at::kLong);
   at::Tensor counts = at::zeros({segments}, as_long);
   u64* counts_p = reinterpret_cast<u64*>(counts.data_ptr<int64_t>());
@@ -331,9 +418,9 @@ void sorted_segment_max(const scalar_t* src, const index_t* index, int64_t rows,
   const RowLaunch by_chunk = row_launch(chunks, channels / vec);
   auto launch = [&](auto width) {
     constexpr int VEC = decltype(width)::value;
-    chunk_max_kernel<scalar_t, VEC><<<by_chunk.grid, by_chunk.block, 0, stream>>>(
+    chunk_max_kernel<scalar_t, VEC, kKeep><<<by_chunk.grid, by_chunk.block, 0, stream>>>(
         src, sorted_row.data_ptr<int64_t>(), sorted_seg.data_ptr<int64_t>(), ends_p, segments,
-        channels, chunks, spill_p, out, argmax);
+        channels, chunks, spill_p, out, argmax, winners);
   };
   switch (vec) {
     case 8:
@@ -351,8 +438,10 @@ void sorted_segment_max(const scalar_t* src, const index_t* index, int64_t rows,
   }
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   const RowLaunch by_chunk_channel = row_launch(chunks, channels);
-  decode_spill_kernel<scalar_t><<<by_chunk_channel.grid, by_chunk_channel.block, 0, stream>>>(
-      sorted_seg.data_ptr<int64_t>(), ends_p, segments, channels, chunks, spill_p, out, argmax);
+  decode_spill_kernel<scalar_t, kKeep>
+      <<<by_chunk_channel.grid, by_chunk_channel.block, 0, stream>>>(
+          sorted_seg.data_ptr<int64_t>(), ends_p, segments, channels, chunks, spill_p, out, argmax,
+          winners);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -373,54 +462,91 @@ void f64_segment_max(const double* src, const index_t* index, int64_t rows, int6
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// Both forwards. with_argmax false: scatter_max_values (argmax undefined on return, except
-// for float64, which computes one anyway).
+// The three forwards: (out, argmax) for Keep::kArgmax, (out, winners) for Keep::kWinners,
+// (out, undefined) for Keep::kValues. float64 computes its argmax in every case.
 std::tuple<at::Tensor, at::Tensor> segment_max_cuda(const at::Tensor& src, const at::Tensor& index,
-                                                    int64_t num_segments, bool with_argmax) {
+                                                    int64_t num_segments, Keep keep) {
   const int64_t rows = src.size(0);
   const int64_t channels = src.size(1);
   const bool f64 = src.scalar_type() == at::kDouble;
   c10::cuda::CUDAGuard guard(src.device());
   at::Tensor out = at::zeros({num_segments, channels}, src.options());
-  at::Tensor argmax;
-  if (with_argmax || f64)
+  at::Tensor argmax, winners;
+  if (keep == Keep::kArgmax || f64)
     argmax = at::full({num_segments, channels}, -1, src.options().dtype(at::kLong));
-  if (rows == 0 || num_segments * channels == 0) return {out, argmax};
+  if (keep == Keep::kWinners) winners = at::zeros({rows, channels}, src.options().dtype(at::kBool));
+  const at::Tensor kept = keep == Keep::kWinners ? winners : argmax;
+  if (rows == 0 || num_segments * channels == 0) return {out, kept};
 
   const at::Tensor src_c = src.contiguous();
   const at::Tensor idx = index.contiguous();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   int64_t* argmax_p = argmax.defined() ? argmax.data_ptr<int64_t>() : nullptr;
+  bool* winners_p = winners.defined() ? winners.data_ptr<bool>() : nullptr;
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_cuda_index", [&] {
     const index_t* idx_p = idx.data_ptr<index_t>();
     if (f64) {
       f64_segment_max<index_t>(src_c.data_ptr<double>(), idx_p, rows, channels, num_segments,
                                out.data_ptr<double>(), argmax_p, stream);
+      if (keep == Keep::kWinners) {
+        const int64_t count = num_segments * channels;
+        winners_from_argmax_kernel<<<flat_blocks(count, 256), 256, 0, stream>>>(
+            argmax_p, count, channels, winners_p);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
       return;
     }
     AT_DISPATCH_SWITCH(src.scalar_type(), "scatter_max_cuda", SORTED_TYPES([&] {
-                         sorted_segment_max<scalar_t, index_t>(
-                             src_c.data_ptr<scalar_t>(), idx_p, rows, channels, num_segments,
-                             src.options(), out.data_ptr<scalar_t>(), argmax_p, stream);
+                         const scalar_t* src_p = src_c.data_ptr<scalar_t>();
+                         scalar_t* out_p = out.data_ptr<scalar_t>();
+                         switch (keep) {
+                           case Keep::kValues:
+                             sorted_segment_max<scalar_t, index_t, Keep::kValues>(
+                                 src_p, idx_p, rows, channels, num_segments, src.options(), out_p,
+                                 nullptr, nullptr, stream);
+                             break;
+                           case Keep::kArgmax:
+                             sorted_segment_max<scalar_t, index_t, Keep::kArgmax>(
+                                 src_p, idx_p, rows, channels, num_segments, src.options(), out_p,
+                                 argmax_p, nullptr, stream);
+                             break;
+                           case Keep::kWinners:
+                             sorted_segment_max<scalar_t, index_t, Keep::kWinners>(
+                                 src_p, idx_p, rows, channels, num_segments, src.options(), out_p,
+                                 nullptr, winners_p, stream);
+                             break;
+                         }
                        }));
   });
-  return {out, argmax};
+  return {out, kept};
+}
+
+// The sorted path tags spilled keys with a 32-bit row.
+void check_row_count(const at::Tensor& src, const char* op) {
+  TORCH_CHECK(src.scalar_type() == at::kDouble || src.size(0) <= int64_t(kRowTagMax), op,
+              ": src may have at most 2^32 - 1 rows on CUDA for 16- and 32-bit floats, got ",
+              src.size(0));
 }
 
 std::tuple<at::Tensor, at::Tensor> scatter_max_cuda(const at::Tensor& src, const at::Tensor& index,
                                                     int64_t num_segments) {
   check_scatter_max_args(src, index, num_segments, "scatter_max");
-  TORCH_CHECK(
-      src.scalar_type() == at::kDouble || src.size(0) <= int64_t(kRowTagMax),
-      "scatter_max: src may have at most 2^32 - 1 rows on CUDA for 16- and 32-bit floats, got ",
-      src.size(0));
-  return segment_max_cuda(src, index, num_segments, /*with_argmax=*/true);
+  check_row_count(src, "scatter_max");
+  return segment_max_cuda(src, index, num_segments, Keep::kArgmax);
 }
 
 at::Tensor scatter_max_values_cuda(const at::Tensor& src, const at::Tensor& index,
                                    int64_t num_segments) {
   check_scatter_max_args(src, index, num_segments, "scatter_max_values");
-  return std::get<0>(segment_max_cuda(src, index, num_segments, /*with_argmax=*/false));
+  return std::get<0>(segment_max_cuda(src, index, num_segments, Keep::kValues));
+}
+
+std::tuple<at::Tensor, at::Tensor> scatter_max_winners_cuda(const at::Tensor& src,
+                                                            const at::Tensor& index,
+                                                            int64_t num_segments) {
+  check_scatter_max_args(src, index, num_segments, "scatter_max_winners");
+  check_row_count(src, "scatter_max_winners");
+  return segment_max_cuda(src, index, num_segments, Keep::kWinners);
 }
 
 at::Tensor scatter_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor& argmax,
@@ -451,6 +577,58 @@ at::Tensor scatter_max_backward_cuda(const at::Tensor& grad_out, const at::Tenso
   return grad_src;
 }
 
+at::Tensor scatter_max_winners_backward_cuda(const at::Tensor& grad_out, const at::Tensor& winners,
+                                             const at::Tensor& index) {
+  check_scatter_max_winners_backward_args(grad_out, winners, index);
+  const int64_t rows = index.size(0);
+  const int64_t segments = grad_out.size(0);
+  const int64_t channels = grad_out.size(1);
+  c10::cuda::CUDAGuard guard(grad_out.device());
+  at::Tensor grad_src = at::empty({rows, channels}, grad_out.options());
+  if (rows == 0 || channels == 0) return grad_src;
+
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor won = winners.contiguous();
+  const at::Tensor idx = index.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_winners_backward_cuda_index", [&] {
+    const index_t* idx_p = idx.data_ptr<index_t>();
+    AT_DISPATCH_FLOATING_TYPES_AND2(
+        at::kHalf, at::kBFloat16, go.scalar_type(), "scatter_max_winners_backward_cuda", [&] {
+          const scalar_t* go_p = go.data_ptr<scalar_t>();
+          const bool* won_p = won.data_ptr<bool>();
+          // grad_src is fresh; grad_out and winners may be views at any offset.
+          const int vec = aligned_width(vector_width(go_p, channels), won_p, 1);
+          const RowLaunch launch = row_launch(rows, channels / vec);
+          auto run = [&](auto width) {
+            constexpr int VEC = decltype(width)::value;
+            // vector_width never exceeds 16 bytes: wider instantiations are not compiled.
+            if constexpr (VEC * sizeof(scalar_t) <= 16) {
+              scatter_max_winners_backward_kernel<scalar_t, index_t, VEC>
+                  <<<launch.grid, launch.block, 0, stream>>>(
+                      go_p, won_p, idx_p, rows, channels, segments, grad_src.data_ptr<scalar_t>());
+            }
+          };
+          switch (vec) {
+            case 8:
+              run(std::integral_constant<int, 8>{});
+              break;
+            case 4:
+              run(std::integral_constant<int, 4>{});
+              break;
+            case 2:
+              run(std::integral_constant<int, 2>{});
+              break;
+            default:
+              run(std::integral_constant<int, 1>{});
+              break;
+          }
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        });
+  });
+  return grad_src;
+}
+
 }  // namespace
 }  // namespace pillar_ext
 
@@ -458,4 +636,6 @@ TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) {
   m.impl("scatter_max", &pillar_ext::scatter_max_cuda);
   m.impl("scatter_max_values", &pillar_ext::scatter_max_values_cuda);
   m.impl("scatter_max_backward", &pillar_ext::scatter_max_backward_cuda);
+  m.impl("scatter_max_winners", &pillar_ext::scatter_max_winners_cuda);
+  m.impl("scatter_max_winners_backward", &pillar_ext::scatter_max_winners_backward_cuda);
 }

@@ -1,5 +1,5 @@
 """``scatter_max``: point -> pillar pooling by maximum; ``scatter_max_values``: the same
-maximum without its argmax, for inference."""
+maximum without its argmax (differentiable through the ``scatter_max_winners`` op)."""
 
 from __future__ import annotations
 
@@ -46,23 +46,32 @@ def scatter_max(
 def scatter_max_values(
     src: torch.Tensor, index: torch.Tensor, num_segments: int, *, check_index: bool = True
 ) -> torch.Tensor:
-    """``scatter_max(src, index, num_segments)[0]`` without the argmax, for inference.
+    """``scatter_max(src, index, num_segments)[0]`` without the argmax ``[S, C]``.
 
-    Arguments, the output and its NaN, tie and empty-segment rules as in
-    :func:`scatter_max`; on each device the values are the ones :func:`scatter_max` gives
-    there (bit for bit, except a NaN's payload). Keeping no argmax is what makes it cheaper:
-    on CUDA the output is its own accumulator (no 64-bit key buffer over every segment and
-    channel, no decode pass); on the CPU the argmax writes go.
+    Arguments, the output ``[S, C]`` (dtype of ``src``) and its NaN, tie and empty-segment
+    rules as in :func:`scatter_max`; on each device the values are the ones
+    :func:`scatter_max` gives there (bit for bit, except a NaN's payload).
 
-    Not differentiable: a ``src`` that requires a gradient while grad mode is on is refused
-    (ValueError); use :func:`scatter_max` there.
+    Gradient: as :func:`scatter_max`'s. Each output gradient flows to the row holding the
+    maximum (the lowest row among ties, the lowest NaN row) and nowhere else; skipped rows
+    and ``index`` get none.
+
+    Cost: without a gradient (``src`` needs none, or grad mode is off) nothing beside the
+    output is kept: on CUDA the output is its own accumulator (no 64-bit key buffer over
+    every segment and channel, no decode pass); on the CPU the argmax writes go. With one,
+    the backward's state is ``winners [N, C]`` bool (the ``scatter_max_winners`` op: whether
+    each row holds its segment's maximum), one byte per point and channel instead of
+    :func:`scatter_max`'s int64 argmax at every segment and channel, and the backward reads
+    it beside its own ``[N, C]`` output. For a canvas (most segments empty, N below S) that is
+    the cheaper gradient: at batch 8 on 512 x 512, 150 MB against 2.1 GB at C = 128. Where
+    the argmax itself is wanted, use :func:`scatter_max`.
     """
     _check_arguments(src, index, num_segments, check_index)
     if src.requires_grad and torch.is_grad_enabled():
-        raise ValueError(
-            "scatter_max_values has no gradient (it keeps no argmax), but src requires one; "
-            "use scatter_max, or call it under torch.no_grad()"
-        )
+        # The winners op records the backward; the winners are autograd's saved state only.
+        if use_compiled("scatter_max_winners", src.device):
+            return torch.ops.pillar_ext.scatter_max_winners(src, index, num_segments)[0]
+        return scatter_max_reference(src, index.long(), num_segments)[0]  # gathers: differentiable
     if use_compiled("scatter_max_values", src.device):
         return torch.ops.pillar_ext.scatter_max_values(src, index, num_segments)
     return scatter_max_values_reference(src, index.long(), num_segments)
@@ -122,3 +131,35 @@ if _loader.LOADED and hasattr(torch.ops.pillar_ext, "scatter_max_values"):
     @torch.library.register_fake("pillar_ext::scatter_max_values")
     def _scatter_max_values_fake(src, index, num_segments):
         return src.new_empty((num_segments, src.shape[1]))
+
+
+# Likewise the winners ops: without them a gradient goes through the reference.
+if _loader.LOADED and hasattr(torch.ops.pillar_ext, "scatter_max_winners"):
+
+    @torch.library.register_fake("pillar_ext::scatter_max_winners")
+    def _scatter_max_winners_fake(src, index, num_segments):
+        return src.new_empty((num_segments, src.shape[1])), src.new_empty(src.shape, dtype=torch.bool)
+
+    @torch.library.register_fake("pillar_ext::scatter_max_winners_backward")
+    def _scatter_max_winners_backward_fake(grad_out, winners, index):
+        return grad_out.new_empty((index.shape[0], grad_out.shape[1]))
+
+    def _scatter_max_winners_setup_context(ctx, inputs, output):
+        _, index, _ = inputs
+        _, winners = output
+        ctx.save_for_backward(index, winners)
+        # As for scatter_max: no zero tensor for the winners' (never used) gradient.
+        ctx.set_materialize_grads(False)
+
+    def _scatter_max_winners_backward(ctx, grad_out, grad_winners):
+        if grad_out is None:
+            return None, None, None
+        index, winners = ctx.saved_tensors
+        grad_src = torch.ops.pillar_ext.scatter_max_winners_backward(grad_out, winners, index)
+        return grad_src, None, None
+
+    torch.library.register_autograd(
+        "pillar_ext::scatter_max_winners",
+        _scatter_max_winners_backward,
+        setup_context=_scatter_max_winners_setup_context,
+    )

@@ -12,7 +12,12 @@ from .box_iou import box_iou_reference
 from .nms_rotated import nms_rotated_reference
 from .pillar_statistics import pillar_statistics_reference
 from .points_in_boxes import points_in_boxes_reference
-from .scatter_max import scatter_max_reference, scatter_max_values_reference
+from .scatter_max import (
+    scatter_max_reference,
+    scatter_max_values_reference,
+    scatter_max_winners_backward_reference,
+    scatter_max_winners_reference,
+)
 
 __all__ = [
     "batch_norm_relu_backward_reference",
@@ -24,4 +29,6 @@ __all__ = [
     "points_in_boxes_reference",
     "scatter_max_reference",
     "scatter_max_values_reference",
+    "scatter_max_winners_backward_reference",
+    "scatter_max_winners_reference",
 ]

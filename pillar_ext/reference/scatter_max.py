@@ -1,4 +1,5 @@
-"""Reference of ``scatter_max`` built from ``torch.scatter_reduce``."""
+"""References of ``scatter_max``, ``scatter_max_values`` and ``scatter_max_winners`` built from
+``torch.scatter_reduce``."""
 
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ def scatter_max_reference(
     """
     n, c = src.shape
     if n == 0:  # nothing to gather from: every segment is empty
-        out = src.new_zeros((num_segments, c))
+        # Zeros that are still a function of src (an empty sum), as the kernels' output is
+        # to autograd: a backward through them runs, and gives src its empty gradient.
+        out = src.sum(0, keepdim=True).expand(num_segments, c).clone()
         return out, torch.full((num_segments, c), -1, dtype=torch.int64, device=src.device)
     index = index.long()
     valid = (index >= 0) & (index < num_segments)
@@ -53,3 +56,34 @@ def scatter_max_values_reference(src: torch.Tensor, index: torch.Tensor, num_seg
     needed: the ``scatter_max_values`` op's reference)."""
     with torch.no_grad():
         return scatter_max_reference(src, index, num_segments)[0]
+
+
+def scatter_max_winners_reference(
+    src: torch.Tensor, index: torch.Tensor, num_segments: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``out [num_segments, C]`` of :func:`scatter_max_reference` and ``winners [N, C]`` bool:
+    ``winners[i, c]`` is True where row ``i`` is the argmax of its segment for channel ``c``
+    (so at most one row per segment and channel; all False for skipped rows). Not
+    differentiable itself: the ``scatter_max_winners`` op's reference."""
+    n, c = src.shape
+    with torch.no_grad():
+        out, argmax = scatter_max_reference(src, index, num_segments)
+        winners = torch.zeros(n * c, dtype=torch.bool, device=src.device)
+        cols = torch.arange(c, device=src.device).unsqueeze(0)
+        winners[(argmax * c + cols)[argmax >= 0]] = True
+    return out, winners.view(n, c)
+
+
+def scatter_max_winners_backward_reference(
+    grad_out: torch.Tensor, winners: torch.Tensor, index: torch.Tensor
+) -> torch.Tensor:
+    """``grad_src [N, C]``: ``grad_out[index[i], c]`` where ``winners[i, c]``, else 0 (and 0
+    for rows whose index is negative or >= ``grad_out.shape[0]``)."""
+    segments = grad_out.shape[0]
+    index = index.long()
+    valid = (index >= 0) & (index < segments)
+    if segments == 0:  # nothing to read: every row is skipped
+        return grad_out.new_zeros((index.shape[0], grad_out.shape[1]))
+    upstream = grad_out.index_select(0, index.clamp(0, segments - 1))
+    keep = winners & valid.unsqueeze(1)
+    return torch.where(keep, upstream, torch.zeros_like(upstream))

@@ -25,6 +25,16 @@ __all__ = ["OFF_GRID", "CanvasMax", "PointMLP", "gather_from_canvas", "scatter_t
 # docs/benchmarks.md). tools/bench_model.py --scatter-values-only overrides it.
 VALUES_ONLY_DEVICES: set[str] = {"cpu", "cuda"}
 
+# Devices on which a scatter that needs a gradient (training) is scatter_max_values too: its
+# backward keeps winners [N, C] bool (a byte per point and channel) where scatter_max keeps
+# and fills an int64 argmax [S, C] over every canvas cell. CUDA: at batch 8 on 512 x 512
+# (N = 1.2M, S = 2.1M, C = 128) that argmax is 2.1 GB a call, whose fills took 2.0 ms of the
+# H100 training step and its backward's reads 1.4 ms (winners: 150 MB; not yet timed on a
+# GPU). CPU: 100k points x 128 on a 512 x 512 canvas, forward + backward, 2 cores
+# (2026-12-25): float32 169-179 ms against 310-347 with scatter_max, bfloat16 104-140
+# against 260-321.
+TRAINING_VALUES_ONLY_DEVICES: set[str] = {"cpu", "cuda"}
+
 
 def scatter_to_canvas(
     features: torch.Tensor, pillar: torch.Tensor, batch_size: int, grid: Grid, channels_last: bool = True
@@ -40,7 +50,8 @@ def scatter_to_canvas(
     """
     h, w = grid.shape
     segments = batch_size * h * w
-    if features.device.type in VALUES_ONLY_DEVICES and not (features.requires_grad and torch.is_grad_enabled()):
+    wants_grad = features.requires_grad and torch.is_grad_enabled()
+    if features.device.type in (TRAINING_VALUES_ONLY_DEVICES if wants_grad else VALUES_ONLY_DEVICES):
         pooled = pillar_ext.scatter_max_values(features, pillar, segments, check_index=False)
     else:
         pooled, _ = pillar_ext.scatter_max(features, pillar, segments, check_index=False)

@@ -428,5 +428,10 @@ def test_inference_scatters_without_argmax_and_gives_the_same_maps(views, monkey
     for name in ("cls_logits", "box_regression"):
         assert torch.equal(getattr(fast, name), getattr(kept, name)), name
     monkeypatch.setattr(pointnet, "VALUES_ONLY_DEVICES", {"cpu"})
-    forward()  # grad mode on: the scatters keep their argmax for the backward
-    assert calls["values"] == scatters and calls["argmax"] == 2 * scatters
+    # Grad mode on: TRAINING_VALUES_ONLY_DEVICES decides (the values op keeps winners for
+    # its backward; scatter_max its argmax).
+    forward()
+    assert calls["values"] == 2 * scatters and calls["argmax"] == scatters
+    monkeypatch.setattr(pointnet, "TRAINING_VALUES_ONLY_DEVICES", set())
+    forward()
+    assert calls["values"] == 2 * scatters and calls["argmax"] == 2 * scatters

@@ -12,10 +12,16 @@ from dataclasses import dataclass
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import pillar_ext
 from pillar_ext import _loader
-from pillar_ext.reference import scatter_max_reference, scatter_max_values_reference
+from pillar_ext.reference import (
+    scatter_max_reference,
+    scatter_max_values_reference,
+    scatter_max_winners_backward_reference,
+    scatter_max_winners_reference,
+)
 
 scatter_max_module = importlib.import_module("pillar_ext.ops.scatter_max")
 
@@ -160,29 +166,30 @@ def test_gradient_goes_to_argmax_only(dtype, device):
     assert torch.equal(leaf.grad.double().sum(0), (grad.double() * filled).sum(0))
 
 
+class DispatchLog(TorchDispatchMode):
+    """Records (op, dtype, shape) of every tensor the ops run under it return."""
+
+    def __init__(self):
+        super().__init__()
+        self.made: list[tuple[str, torch.dtype, tuple[int, ...]]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in out if isinstance(out, (tuple, list)) else [out]:
+            if isinstance(t, torch.Tensor):
+                self.made.append((str(func), t.dtype, tuple(t.shape)))
+        return out
+
+
 @needs_compiled
 @pytest.mark.parametrize("device", DEVICES)
 def test_backward_makes_no_gradient_for_argmax(device):
     # argmax takes no gradient; a zero tensor materialised for it would be an int64 fill of
     # segments x channels (a whole canvas) in every training step.
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class Shapes(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.made = []
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            out = func(*args, **(kwargs or {}))
-            for t in out if isinstance(out, (tuple, list)) else [out]:
-                if isinstance(t, torch.Tensor):
-                    self.made.append((str(func), t.dtype, tuple(t.shape)))
-            return out
-
     leaf = exact_values(30, 4, torch.float32).to(device).requires_grad_()
     out, _ = pillar_ext.scatter_max(leaf, torch.randint(-1, 500, (30,), device=device), 500)
     loss = out.sum()
-    with Shapes() as log:
+    with DispatchLog() as log:
         loss.backward()
     assert [m for m in log.made if m[1] == torch.int64] == [], log.made
     assert any("scatter_max_backward" in m[0] for m in log.made), log.made
@@ -444,14 +451,32 @@ def test_values_only_opcheck(dtype, index_dtype, device):
     torch.library.opcheck(torch.ops.pillar_ext.scatter_max_values.default, (src, index, 7))
 
 
-def test_values_only_refuses_a_gradient_and_runs_without_one():
-    src = exact_values(20, 3, torch.float32).requires_grad_()
-    index = torch.randint(-1, 5, (20,))
-    with pytest.raises(ValueError, match="scatter_max_values has no gradient"):
-        pillar_ext.scatter_max_values(src, index, 5)
-    with torch.no_grad():
-        values = pillar_ext.scatter_max_values(src, index, 5)
-    assert_same_values(values, loop_scatter_max(src.detach(), index, 5)[0])
+@needs_compiled
+def test_values_only_records_the_winners_op_only_when_a_gradient_is_wanted():
+    # Without a gradient nothing but the values is computed; with one, the winners op runs
+    # and its backward, and neither makes an int64 tensor (scatter_max's argmax [S, C]) nor
+    # any bool tensor but the [N, C] winners. (check_index=False: the check's index.max() is
+    # an int64 tensor of its own.)
+    src = exact_values(20, 3, torch.float32)
+    index = torch.randint(-1, 500, (20,))
+    want = loop_scatter_max(src, index, 500)[0]
+    for grad_mode, requires_grad in [(False, True), (True, False)]:
+        leaf = src.clone().requires_grad_(requires_grad)
+        with torch.set_grad_enabled(grad_mode), DispatchLog() as log:
+            values = pillar_ext.scatter_max_values(leaf, index, 500, check_index=False)
+        assert_same_values(values, want)
+        assert values.grad_fn is None
+        assert [m[0] for m in log.made] == ["pillar_ext.scatter_max_values.default"], log.made
+    leaf = src.clone().requires_grad_()
+    with DispatchLog() as log:
+        values = pillar_ext.scatter_max_values(leaf, index, 500, check_index=False)
+        values.sum().backward()
+    assert_same_values(values.detach(), want)
+    ops = [m[0] for m in log.made]
+    assert "pillar_ext.scatter_max_winners.default" in ops and "pillar_ext.scatter_max_values.default" not in ops
+    assert "pillar_ext.scatter_max_winners_backward.default" in ops, ops
+    assert [m for m in log.made if m[1] == torch.int64] == [], log.made
+    assert [m[2] for m in log.made if m[1] == torch.bool] == [(20, 3)], log.made
 
 
 @pytest.mark.parametrize(
@@ -539,3 +564,286 @@ def test_values_only_cuda_graph_capture():
     src.copy_(exact_values(5_000, 16, torch.bfloat16).cuda())
     graph.replay()
     assert_same_values(captured, pillar_ext.scatter_max(src.cpu(), index.cpu(), 300)[0])
+
+
+# scatter_max_winners: the differentiable scatter_max_values. winners[i, c] marks the row that
+# scatter_max's argmax names; the backward sends grad_out there and nowhere else.
+
+
+def winners_from_argmax(argmax: torch.Tensor, rows: int) -> torch.Tensor:
+    """The ``[rows, C]`` bool mask of the rows an ``argmax [S, C]`` names (on its device)."""
+    mask = torch.zeros(rows, argmax.shape[1], dtype=torch.bool, device=argmax.device)
+    seg, col = (argmax >= 0).nonzero(as_tuple=True)
+    mask[argmax[seg, col], col] = True
+    return mask
+
+
+def _unchecked_out_of_range_case(dtype):
+    src = exact_values(40, 4, dtype)
+    index = torch.randint(-1, 6, (40,))
+    index[[2, 9, 30]] = torch.tensor([6, 7, 10_000])
+    return src, index, 6
+
+
+WINNER_CASES = [
+    *CASES,
+    Case("C = 0", lambda d: (torch.empty(7, 0, dtype=d), torch.randint(-1, 3, (7,)), 3)),
+    Case("one row", lambda d: (exact_values(1, 5, d), torch.tensor([2]), 4)),
+    Case("out-of-range index, unchecked", _unchecked_out_of_range_case),
+]
+
+
+def skipped_as_negative(index: torch.Tensor, segments: int) -> torch.Tensor:
+    """index with every entry >= segments made -1 (what the kernels do with them)."""
+    return torch.where(index < segments, index, torch.full_like(index, -1))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("case", WINNER_CASES, ids=lambda c: c.name)
+def test_winners_are_the_rows_scatter_max_names(case, dtype, device):
+    src, index, segments = case.build(dtype)
+    want_out, want_argmax = loop_scatter_max(src, skipped_as_negative(index, segments), segments)
+    want = winners_from_argmax(want_argmax, src.shape[0])
+    ref_out, ref_winners = scatter_max_winners_reference(src, index.long(), segments)
+    assert ref_winners.dtype == torch.bool and torch.equal(ref_winners, want)
+    assert_same_values(ref_out, want_out)
+    if not _loader.LOADED:
+        return
+    src, index = src.to(device), index.to(device)
+    out, winners = torch.ops.pillar_ext.scatter_max_winners(src, index, segments)
+    assert winners.dtype == torch.bool and winners.shape == src.shape and winners.device.type == device
+    assert torch.equal(winners.cpu(), want)
+    assert_same_values(out, want_out)
+    # What scatter_max gives on this device: its argmax's rows, its values bit for bit.
+    with_argmax, argmax = torch.ops.pillar_ext.scatter_max(src, index, segments)
+    assert torch.equal(winners, winners_from_argmax(argmax, src.shape[0]))
+    assert_same_values(out, with_argmax)
+    finite = ~with_argmax.isnan()
+    assert torch.equal(out[finite].signbit(), with_argmax[finite].signbit())
+
+
+@needs_compiled
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("case", WINNER_CASES, ids=lambda c: c.name)
+def test_winners_backward_is_scatter_max_backward(case, dtype, device):
+    src, index, segments = case.build(dtype)
+    src, index = src.to(device), index.to(device)
+    grad_out = exact_values(segments, src.shape[1], dtype).to(device)
+    _, winners = torch.ops.pillar_ext.scatter_max_winners(src, index, segments)
+    _, argmax = torch.ops.pillar_ext.scatter_max(src, index, segments)
+    grad = torch.ops.pillar_ext.scatter_max_winners_backward(grad_out, winners, index)
+    assert grad.dtype == dtype and grad.shape == src.shape
+    assert torch.equal(grad, torch.ops.pillar_ext.scatter_max_backward(grad_out, argmax, index))
+    assert torch.equal(grad, scatter_max_winners_backward_reference(grad_out, winners, index))
+    skipped = (index < 0) | (index >= segments)
+    assert torch.all(grad[skipped] == 0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("case", WINNER_CASES, ids=lambda c: c.name)
+@pytest.mark.parametrize("implementation", ["compiled", "reference"])
+def test_values_only_gradient_is_scatter_max_gradient(implementation, case, dtype, device, monkeypatch):
+    if implementation == "compiled" and not _loader.LOADED:
+        pytest.skip("compiled library not loaded")
+    if implementation == "reference":
+        monkeypatch.setattr(scatter_max_module, "use_compiled", lambda *a: False)
+    src, index, segments = case.build(dtype)
+    src, index = src.to(device), index.to(device)
+    grad = exact_values(segments, src.shape[1], dtype).to(device)
+    leaf = src.clone().requires_grad_()
+    values = pillar_ext.scatter_max_values(leaf, index, segments, check_index=False)
+    assert values.requires_grad
+    values.backward(grad)
+    argmax_leaf = src.clone().requires_grad_()
+    with_argmax, _ = pillar_ext.scatter_max(argmax_leaf, index, segments, check_index=False)
+    with_argmax.backward(grad)
+    assert_same_values(values.detach(), with_argmax.detach())
+    assert torch.equal(leaf.grad, argmax_leaf.grad)
+    # And the definition's: each output gradient on its segment's lowest winning row.
+    _, want_argmax = loop_scatter_max(src, skipped_as_negative(index, segments).cpu(), segments)
+    want = torch.zeros(src.shape, dtype=torch.float64)
+    seg, col = (want_argmax >= 0).nonzero(as_tuple=True)
+    want[want_argmax[seg, col], col] = grad.cpu().double()[seg, col]
+    assert torch.equal(leaf.grad.cpu().double(), want)
+
+
+def test_values_only_gradient_goes_to_the_lowest_tied_row():
+    src = torch.tensor([[2.0, 1.0], [2.0, float("nan")], [2.0, float("nan")], [-0.0, 0.0], [0.0, -0.0]])
+    index = torch.tensor([0, 0, 0, 1, 1])
+    leaf = src.clone().requires_grad_()
+    pillar_ext.scatter_max_values(leaf, index, 2).backward(torch.tensor([[1.0, 2.0], [3.0, 4.0]]))
+    assert leaf.grad.tolist() == [[1.0, 0.0], [0.0, 2.0], [0.0, 0.0], [3.0, 4.0], [0.0, 0.0]]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_values_only_gradcheck_float64(device):
+    # Distinct values: no ties, so the maximum is differentiable at the test point.
+    n, c, segments = 14, 3, 5
+    src = torch.randperm(n * c, dtype=torch.float64).view(n, c).to(device).requires_grad_()
+    index = torch.randint(-1, segments, (n,), device=device)
+    assert torch.autograd.gradcheck(lambda s: pillar_ext.scatter_max_values(s, index, segments), (src,))
+
+
+@needs_compiled
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("index_dtype", [torch.int64, torch.int32], ids=str)
+def test_winners_opcheck(dtype, index_dtype, device):
+    src = exact_values(30, 5, dtype).to(device).requires_grad_()
+    index = torch.randint(-1, 7, (30,), dtype=index_dtype, device=device)
+    torch.library.opcheck(torch.ops.pillar_ext.scatter_max_winners.default, (src, index, 7))
+    _, winners = torch.ops.pillar_ext.scatter_max_winners(src.detach(), index, 7)
+    grad_out = exact_values(7, 5, dtype).to(device)
+    torch.library.opcheck(torch.ops.pillar_ext.scatter_max_winners_backward.default, (grad_out, winners, index))
+
+
+@needs_compiled
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32, torch.float64], ids=str)
+def test_winners_backward_reads_views_at_any_offset(dtype, device):
+    # grad_out and winners one element into their storage: the CUDA kernel must fall back
+    # from its vector loads (16 bytes of grad_out, 8 of winners) rather than misread.
+    n, c, segments = 300, 16, 40
+    src = exact_values(n, c, dtype).to(device)
+    index = torch.randint(-1, segments, (n,), device=device)
+    _, winners = torch.ops.pillar_ext.scatter_max_winners(src, index, segments)
+    grad_out = exact_values(segments, c, dtype).to(device)
+    want = torch.ops.pillar_ext.scatter_max_winners_backward(grad_out, winners, index)
+    for shift_grad, shift_winners in [(1, 0), (0, 1), (0, 4), (3, 5)]:
+        g = torch.zeros(segments * c + shift_grad, dtype=dtype, device=device)
+        g[shift_grad:] = grad_out.flatten()
+        w = torch.zeros(n * c + shift_winners, dtype=torch.bool, device=device)
+        w[shift_winners:] = winners.flatten()
+        got = torch.ops.pillar_ext.scatter_max_winners_backward(
+            g[shift_grad:].view(segments, c), w[shift_winners:].view(n, c), index
+        )
+        assert torch.equal(got, want), (shift_grad, shift_winners)
+    assert torch.equal(want, scatter_max_winners_backward_reference(grad_out, winners, index))
+
+
+@needs_compiled
+def test_winners_kernels_check_their_arguments():
+    op = torch.ops.pillar_ext
+    with pytest.raises(RuntimeError, match="scatter_max_winners: src must be 2-D"):
+        op.scatter_max_winners(torch.ones(3), torch.tensor([0, 1, 1]), 3)
+    with pytest.raises(RuntimeError, match="scatter_max_winners: index must be int64 or int32"):
+        op.scatter_max_winners(torch.ones(3, 2), torch.tensor([0.0, 1.0, 1.0]), 3)
+    index = torch.tensor([0, 1, 1])
+    with pytest.raises(RuntimeError, match="winners must be bool"):
+        op.scatter_max_winners_backward(torch.ones(2, 2), torch.zeros(3, 2, dtype=torch.uint8), index)
+    with pytest.raises(RuntimeError, match=r"winners must be \[N, C\] = \[3, 2\]"):
+        op.scatter_max_winners_backward(torch.ones(2, 2), torch.zeros(2, 2, dtype=torch.bool), index)
+    with pytest.raises(RuntimeError, match="grad_out must be 2-D"):
+        op.scatter_max_winners_backward(torch.ones(2), torch.zeros(3, 2, dtype=torch.bool), index)
+
+
+@pytest.mark.slow
+@needs_compiled
+def test_values_only_torch_compile_fullgraph_with_gradient():
+    src = exact_values(64, 8, torch.float32).requires_grad_()
+    index = torch.randint(-1, 10, (64,))
+
+    @torch.compile(fullgraph=True)
+    def pool(s, i):
+        return pillar_ext.scatter_max_values(s, i, 10, check_index=False) * 2
+
+    out = pool(src, index)
+    assert_same_values(out.detach(), loop_scatter_max(src.detach(), index, 10)[0] * 2)
+    out.sum().backward()
+    ref = src.detach().clone().requires_grad_()
+    (pillar_ext.scatter_max(ref, index, 10)[0] * 2).sum().backward()
+    assert torch.equal(src.grad, ref.grad)
+
+
+def pillar_canvas_index(rows: int, segments: int, occupied: int, seed: int) -> torch.Tensor:
+    """LiDAR-like pillar indices: ``occupied`` random cells of ``segments``, a skewed number of
+    rows each (dense near the sensor), in scan order; 2% of the rows skipped (-1)."""
+    gen = torch.Generator().manual_seed(seed)
+    cells = torch.randperm(segments, generator=gen)[:occupied]
+    weight = torch.rand(occupied, generator=gen) ** 4 + 1e-3
+    index = cells[torch.multinomial(weight, rows, replacement=True, generator=gen)]
+    index[torch.rand(rows, generator=gen) < 0.02] = -1
+    return index
+
+
+@pytest.mark.cuda
+def test_winners_cuda_matches_cpu_on_the_batch_8_canvas():
+    # The training step's scatter: 8 x 512 x 512 pillars, 1.2M points in ~5% of them, 128
+    # bf16 channels; against the CPU kernel and CUDA's own scatter_max, forward and backward.
+    torch.manual_seed(0)
+    n, c, segments = 1_200_000, 128, 8 * 512 * 512
+    index = pillar_canvas_index(n, segments, segments // 20, seed=0)
+    src = exact_values(n, c, torch.bfloat16, levels=6)
+    src[torch.rand(n, c) < 1e-5] = float("nan")
+    cpu_out, cpu_winners = torch.ops.pillar_ext.scatter_max_winners(src, index, segments)
+    src_d, index_d = src.cuda(), index.cuda()
+    out, winners = torch.ops.pillar_ext.scatter_max_winners(src_d, index_d, segments)
+    assert torch.equal(winners.cpu(), cpu_winners)
+    assert_same_values(out, cpu_out)
+    with_argmax, argmax = torch.ops.pillar_ext.scatter_max(src_d, index_d, segments)
+    assert torch.equal(winners, winners_from_argmax(argmax, n))
+    assert_same_values(out, with_argmax)
+    del with_argmax
+    grad_out = exact_values(segments, c, torch.bfloat16)
+    grad = torch.ops.pillar_ext.scatter_max_winners_backward(grad_out.cuda(), winners, index_d)
+    assert torch.equal(grad, torch.ops.pillar_ext.scatter_max_backward(grad_out.cuda(), argmax, index_d))
+    assert torch.equal(grad.cpu(), torch.ops.pillar_ext.scatter_max_winners_backward(grad_out, cpu_winners, index))
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("channels", [128, 37])
+@pytest.mark.parametrize("offset", [0, 1], ids=["aligned", "unaligned"])
+def test_winners_cuda_matches_cpu_with_pillars_spanning_chunks(dtype, channels, offset):
+    # Pillars of 1,000 to 4,000 rows span hundreds of the kernel's 16-row chunks, so their
+    # winners come out of the spill buffer; singles and small pillars stay inside one chunk.
+    # Heavy ties (a lattice of 5 values), NaN, -inf and signed zeros; int32 indices.
+    torch.manual_seed(channels + offset)
+    segments = 20_000
+    crowded = [torch.full((int(k),), s) for s, k in zip(range(3, 20_000, 997), torch.randint(1_000, 4_000, (21,)))]
+    index = torch.cat([*crowded, torch.randint(-1, segments, (30_000,))])
+    n = index.shape[0]
+    index = index[torch.randperm(n)].int()
+    src = exact_values(n + offset, channels, dtype, levels=2)[offset:]
+    src[torch.rand(n, channels) < 1e-4] = float("nan")
+    src[torch.rand(n, channels) < 1e-4] = float("-inf")
+    src[torch.rand(n, channels) < 1e-2] = -0.0
+    cpu_out, cpu_winners = torch.ops.pillar_ext.scatter_max_winners(src, index, segments)
+    out, winners = torch.ops.pillar_ext.scatter_max_winners(src.cuda(), index.cuda(), segments)
+    assert torch.equal(winners.cpu(), cpu_winners)
+    assert_same_values(out, cpu_out)
+    _, argmax = torch.ops.pillar_ext.scatter_max(src.cuda(), index.cuda(), segments)
+    assert torch.equal(winners, winners_from_argmax(argmax, n))
+    assert int(winners.sum()) == int((argmax >= 0).sum())  # one winner per filled cell
+    grad_out = exact_values(segments, channels, dtype)
+    assert torch.equal(
+        torch.ops.pillar_ext.scatter_max_winners_backward(grad_out.cuda(), winners, index.cuda()).cpu(),
+        torch.ops.pillar_ext.scatter_max_winners_backward(grad_out, cpu_winners, index),
+    )
+
+
+@pytest.mark.cuda
+def test_winners_cuda_graph_capture():
+    # Forward and backward captured: the replay must redo the winners' zero fill and every
+    # step of the sorted path on the new inputs.
+    src = exact_values(5_000, 64, torch.bfloat16).cuda()
+    index = torch.randint(-1, 300, (5_000,)).cuda()
+    index[:2_000] = 5
+    grad_out = exact_values(300, 64, torch.bfloat16).cuda()
+    torch.cuda.synchronize()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out, winners = torch.ops.pillar_ext.scatter_max_winners(src, index, 300)
+        grad = torch.ops.pillar_ext.scatter_max_winners_backward(grad_out, winners, index)
+    src.copy_(exact_values(5_000, 64, torch.bfloat16).cuda())
+    index.copy_(torch.randint(-1, 300, (5_000,)).cuda())
+    grad_out.copy_(exact_values(300, 64, torch.bfloat16).cuda())
+    graph.replay()
+    want_out, want_winners = torch.ops.pillar_ext.scatter_max_winners(src.cpu(), index.cpu(), 300)
+    assert torch.equal(winners.cpu(), want_winners)
+    assert_same_values(out, want_out)
+    want_grad = torch.ops.pillar_ext.scatter_max_winners_backward(grad_out.cpu(), want_winners, index.cpu())
+    assert torch.equal(grad.cpu(), want_grad)
