@@ -188,13 +188,16 @@ def fused_batch_norm_relu(norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor
     return out
 
 
+_FUSED_FLAG = "fused_batch_norm"
+
+
 def set_fused_batch_norm(module: nn.Module, fused: bool | None) -> None:
     """Sets ``fused_batch_norm`` (None: CUDA only; True; False) on every module under
     ``module`` that has one: :class:`PointMLP`, :class:`LayerBNReLU` and the view CNNs'
     basic blocks."""
     for m in module.modules():
-        if hasattr(m, "fused_batch_norm"):
-            setattr(m, "fused_batch_norm", fused)
+        if hasattr(m, _FUSED_FLAG):
+            setattr(m, _FUSED_FLAG, fused)  # (Module's attribute typing knows no plain flags)
 
 
 def cell_linear(parts: Sequence[torch.Tensor], weights: Sequence[torch.Tensor]) -> torch.Tensor:

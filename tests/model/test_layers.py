@@ -526,7 +526,11 @@ def test_fused_canvas_batch_norm_on_cuda_under_bf16_autocast_and_compile():
     for nets in (fused, plain, compiled):
         with torch.autocast("cuda", torch.bfloat16):
             outs = [net(x) for net in nets]
-        torch.autograd.backward(outs, [torch.ones_like(o) for o in outs])
+        # Random upstream gradients (the same for every variant): with a constant one, the
+        # batch norms' backward would cancel to rounding noise, which no tolerance compares.
+        g = torch.Generator(device="cuda").manual_seed(9)
+        upstream = [torch.randn(o.shape, device="cuda", generator=g).to(o.dtype) for o in outs]
+        torch.autograd.backward(outs, upstream)
         results.append((outs, nets))
     (outs, nets), (outs_plain, plain_nets) = results[0], results[1]
     for variant_outs, variant in (results[0], results[2]):
