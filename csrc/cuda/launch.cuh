@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <type_traits>
 
 namespace pillar_ext {
 
@@ -43,6 +44,26 @@ __device__ __forceinline__ int64_t first_row() {
 }
 __device__ __forceinline__ int64_t row_stride() {
   return static_cast<int64_t>(gridDim.x) * blockDim.y;
+}
+
+// Calls f(std::integral_constant<int, V>{}) with V = vec for vec 8, 4 or 2, else V = 1: a
+// vector width chosen at run time handed to a kernel template that takes it at compile time.
+template <typename F>
+void with_vector_width(int vec, F&& f) {
+  switch (vec) {
+    case 8:
+      f(std::integral_constant<int, 8>{});
+      break;
+    case 4:
+      f(std::integral_constant<int, 4>{});
+      break;
+    case 2:
+      f(std::integral_constant<int, 2>{});
+      break;
+    default:
+      f(std::integral_constant<int, 1>{});
+      break;
+  }
 }
 
 }  // namespace pillar_ext

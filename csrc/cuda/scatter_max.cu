@@ -422,20 +422,7 @@ void sorted_segment_max(const scalar_t* src, const index_t* index, int64_t rows,
         src, sorted_row.data_ptr<int64_t>(), sorted_seg.data_ptr<int64_t>(), ends_p, segments,
         channels, chunks, spill_p, out, argmax, winners);
   };
-  switch (vec) {
-    case 8:
-      launch(std::integral_constant<int, 8>{});
-      break;
-    case 4:
-      launch(std::integral_constant<int, 4>{});
-      break;
-    case 2:
-      launch(std::integral_constant<int, 2>{});
-      break;
-    default:
-      launch(std::integral_constant<int, 1>{});
-      break;
-  }
+  with_vector_width(vec, launch);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   const RowLaunch by_chunk_channel = row_launch(chunks, channels);
   decode_spill_kernel<scalar_t, kKeep>
@@ -609,20 +596,7 @@ at::Tensor scatter_max_winners_backward_cuda(const at::Tensor& grad_out, const a
                       go_p, won_p, idx_p, rows, channels, segments, grad_src.data_ptr<scalar_t>());
             }
           };
-          switch (vec) {
-            case 8:
-              run(std::integral_constant<int, 8>{});
-              break;
-            case 4:
-              run(std::integral_constant<int, 4>{});
-              break;
-            case 2:
-              run(std::integral_constant<int, 2>{});
-              break;
-            default:
-              run(std::integral_constant<int, 1>{});
-              break;
-          }
+          with_vector_width(vec, run);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         });
   });
