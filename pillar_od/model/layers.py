@@ -50,8 +50,8 @@ def batch_norm_relu_2d(norm: nn.BatchNorm2d, x: torch.Tensor, fused: bool | None
     the rows ``[B * H * W, C]`` of :func:`pillar_ext.batch_norm_relu`, so where
     :func:`fuses_batch_norm` allows it goes through that op as a view, no copy, and comes
     back channels-last. Why: at the view CNNs' full resolution (``[8, 128, 512, 512]`` bf16,
-    0.54 GB a tensor) the op's forward + backward took 1.29 ms where Inductor's compiled
-    batch norm + ReLU took 1.76 (H200, ``tools/bench_canvas_norm.py``, 2026-12-25,
+    0.54 GB a tensor) the op's forward + backward took 1.27 ms where Inductor's compiled
+    batch norm + ReLU took 1.65 (H200, ``tools/bench_ops.py --only canvas``, 2026-12-25,
     docs/benchmarks.md). Other layouts, evaluation mode and the CPU by default take torch's
     batch norm and ReLU."""
     channels_last = x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last)
