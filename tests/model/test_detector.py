@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
 import pillar_ext
 from pillar_od.config import CONFIG_DIR
 from pillar_od.data.frame import collate
-from pillar_od.model import PillarOD
+from pillar_od.model import PillarOD, layers
 from pillar_od.model.detector import union_of_intervals
 from pillar_od.model.pointnet import gather_from_canvas
 from pillar_od.task import HEAD_TYPES, build_task
@@ -435,3 +437,41 @@ def test_inference_scatters_without_argmax_and_gives_the_same_maps(views, monkey
     monkeypatch.setattr(pointnet, "TRAINING_VALUES_ONLY_DEVICES", set())
     forward()
     assert calls["values"] == 2 * scatters and calls["argmax"] == 2 * scatters
+
+
+def test_the_fused_batch_norms_train_the_whole_detector_as_the_unfused_ones():
+    """Every batch norm + ReLU that CUDA training fuses (point MLPs, canvases), forced fused
+    on the CPU, against the same model unfused: one training step's loss, every parameter's
+    gradient and every running statistic agree, and the fused canvases were really taken
+    (channels-last model, as training builds it)."""
+    cfg = tiny_config()
+    torch.manual_seed(4)
+    fused = PillarOD(cfg.model).to(memory_format=torch.channels_last).train()
+    plain = copy.deepcopy(fused)
+    layers.set_fused_batch_norm(fused, True)
+    layers.set_fused_batch_norm(plain, False)
+    batch = batch_of_two(num_pedestrians=0)
+    task = build_task(cfg)
+    calls = []
+    original = layers.fused_batch_norm_relu
+
+    def counting(norm, x):
+        calls.append(type(norm).__name__)
+        return original(norm, x)
+
+    layers.fused_batch_norm_relu = counting
+    try:
+        loss = task.loss(fused(batch.points, batch.point_batch, batch.batch_size), batch).total
+    finally:
+        layers.fused_batch_norm_relu = original
+    assert set(calls) == {"BatchNorm1d", "BatchNorm2d"}, "the point MLPs and the canvases both fused"
+    assert calls.count("BatchNorm2d") >= 10, calls  # view CNNs, backbone and heads
+    loss_plain = task.loss(plain(batch.points, batch.point_batch, batch.batch_size), batch).total
+    torch.testing.assert_close(loss, loss_plain, rtol=1e-4, atol=1e-5)
+    loss.backward()
+    loss_plain.backward()
+    for (name, a), (_, b) in zip(fused.named_parameters(), plain.named_parameters()):
+        scale = b.grad.abs().max().item() if b.grad is not None else 0.0
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-3 * scale + 1e-7, msg=name)
+    for (name, a), (_, b) in zip(fused.named_buffers(), plain.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
