@@ -423,17 +423,16 @@ class PillarOD(nn.Module):
             return self.fusion(torch.cat(gathered + [pointwise], dim=1))
         first = self._fusion_input_layer
         weight = first.weight[:, self._pointwise_column :]
-        if first.bias is not None or not gathered:
-            out = nn.functional.linear(pointwise, weight, first.bias)
-            for view_part in gathered:
-                out = out + view_part
-            return self.fusion.after_first_linear(out)
+        if not gathered:
+            return self.fusion.after_first_linear(nn.functional.linear(pointwise, weight, first.bias))
         # The views' shares summed, then the point-wise share's product added to them in the
         # matrix product's epilogue (addmm): one [N, C] pass fewer than adding each share to
         # the product (0.3 ms a pass at batch 8 on an H100, 2026-12-25).
         views = gathered[0]
         for view_part in gathered[1:]:
             views = views + view_part
+        if first.bias is not None:
+            views = views + first.bias
         return self.fusion.after_first_linear(torch.addmm(views, pointwise, weight.t()))
 
     def _check_point_mask(self, point_mask: torch.Tensor, points: torch.Tensor, chunk: int | None) -> None:
