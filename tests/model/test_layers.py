@@ -516,34 +516,51 @@ def test_canvas_batch_norm_fuses_only_channels_last_training_canvases():
 
 @pytest.mark.cuda
 def test_fused_canvas_batch_norm_on_cuda_under_bf16_autocast_and_compile():
+    """Fused (eager and compiled) against torch's batch norm, both in bf16 under autocast:
+    the same outputs and running statistics; and gradients as close to a float32 run's as
+    torch's own bf16 gradients are (bf16 rounding in a different order makes the two bf16
+    runs differ by about as much as each differs from float32, so they are not compared
+    with each other directly)."""
     fused, plain = _twin_canvas_nets("cuda", torch.float32)
     set_fused_batch_norm(fused, None)  # the default: fused on CUDA
+    reference = copy.deepcopy(plain)
     compiled = copy.deepcopy(fused)
     for net in compiled:
         net.compile(dynamic=False)
     x = (torch.randn(4, 6, 64, 64, device="cuda") * 3).contiguous(memory_format=torch.channels_last)
-    results = []
-    for nets in (fused, plain, compiled):
-        with torch.autocast("cuda", torch.bfloat16):
+    results = {}
+    for name, nets, bf16 in (
+        ("fused", fused, True),
+        ("plain", plain, True),
+        ("compiled", compiled, True),
+        ("float32", reference, False),
+    ):
+        with torch.autocast("cuda", torch.bfloat16, enabled=bf16):
             outs = [net(x) for net in nets]
         # Random upstream gradients (the same for every variant): with a constant one, the
-        # batch norms' backward would cancel to rounding noise, which no tolerance compares.
+        # batch norms' backward would cancel to rounding noise.
         g = torch.Generator(device="cuda").manual_seed(9)
         upstream = [torch.randn(o.shape, device="cuda", generator=g).to(o.dtype) for o in outs]
         torch.autograd.backward(outs, upstream)
-        results.append((outs, nets))
-    (outs, nets), (outs_plain, plain_nets) = results[0], results[1]
-    for variant_outs, variant in (results[0], results[2]):
+        results[name] = (outs, nets)
+    outs_plain, plain_nets = results["plain"]
+    reference_grads = {n: p.grad for n, p in reference.named_parameters()}
+    plain_grads = {n: p.grad for n, p in plain_nets.named_parameters()}
+    for variant in ("fused", "compiled"):
+        variant_outs, nets = results[variant]
         for a, b in zip(variant_outs, outs_plain):
             assert a.dtype == b.dtype == torch.bfloat16
             # bf16 through several layers: a few elements differ by some units in the last
             # place (0.03 at values near 4), the mean by far less.
             torch.testing.assert_close(a.float(), b.float(), rtol=5e-2, atol=0.1)
             assert (a.float() - b.float()).abs().mean() < 5e-3
-        for (name, a), (_, b) in zip(variant.named_parameters(), plain_nets.named_parameters()):
-            torch.testing.assert_close(a.grad, b.grad, rtol=5e-2, atol=5e-2 * b.grad.abs().max().item(), msg=name)
-        for (name, a), (_, b) in zip(variant.named_buffers(), plain_nets.named_buffers()):
-            torch.testing.assert_close(a.float(), b.float(), rtol=1e-2, atol=1e-2, msg=name)
+        for name, p in nets.named_parameters():
+            truth = reference_grads[name]
+            error, plain_error = (p.grad - truth).norm().item(), (plain_grads[name] - truth).norm().item()
+            allowed = 2 * plain_error + 1e-3 * truth.norm().item()
+            assert error <= allowed, f"{variant} {name}: gradient error {error:.3g}, torch's bf16 {plain_error:.3g}"
+        for (name, a), (_, b) in zip(nets.named_buffers(), plain_nets.named_buffers()):
+            torch.testing.assert_close(a.float(), b.float(), rtol=1e-2, atol=1e-2, msg=lambda m, n=name: f"{n}: {m}")
 
 
 @pytest.mark.cuda
