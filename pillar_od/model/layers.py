@@ -37,7 +37,14 @@ def fuses_batch_norm(norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor, fus
     """Whether ``norm`` + ReLU on ``x`` can run as :func:`fused_batch_norm_relu`: a training
     batch norm (batch statistics) with an affine transform, on CUDA unless ``fused`` says
     otherwise, over at least 2 rows (fewer stay with torch's batch norm, which answers them
-    as it always has: an error for 1 row, an empty output for none; the op refuses both)."""
+    as it always has: an error for 1 row, an empty output for none; the op refuses both).
+
+    Only the local batch norms (``BatchNorm1d``, ``BatchNorm2d``) fuse, whatever ``fused``
+    says: the op's statistics are this process's batch, and a synchronised batch norm
+    (``SyncBatchNorm`` in multi-GPU training, :class:`pillar_od.distributed.
+    AllReduceBatchNorm` on CPUs) must normalise by those of every process's batch."""
+    if not isinstance(norm, (nn.BatchNorm1d, nn.BatchNorm2d)):
+        return False
     wanted = x.is_cuda if fused is None else fused
     uses_batch_statistics = norm.training or norm.running_mean is None
     affine = norm.weight is not None and norm.bias is not None

@@ -514,6 +514,34 @@ def test_canvas_batch_norm_fuses_only_channels_last_training_canvases():
     assert not layers.fuses_batch_norm(norm, cl, True), "evaluation normalises with the running statistics"
 
 
+def test_synchronised_batch_norms_never_fuse():
+    """Multi-process training converts every batch norm to a synchronised one (SyncBatchNorm
+    on CUDA, AllReduceBatchNorm on CPUs), whose statistics are those of all processes'
+    batches: the fused op, which sees only this process's rows, must not replace them, even
+    when forced on."""
+    from pillar_od.distributed import AllReduceBatchNorm, convert_sync_batchnorm
+
+    rows = torch.randn(6, 4)
+    canvas = torch.randn(2, 4, 3, 3).contiguous(memory_format=torch.channels_last)
+    for norm in (nn.SyncBatchNorm(4), AllReduceBatchNorm(4)):
+        assert not layers.fuses_batch_norm(norm, rows, True)
+        assert not layers.fuses_batch_norm(norm, canvas, True)
+    assert layers.fuses_batch_norm(nn.BatchNorm1d(4), rows, True)
+    nets = convert_sync_batchnorm(
+        nn.ModuleList([layers.PointMLP(4, 4), layers.conv_bn_relu(4, 4)]), torch.device("cpu")
+    )
+    set_fused_batch_norm(nets, True)
+    calls = []
+    original = layers.fused_batch_norm_relu
+    try:
+        layers.fused_batch_norm_relu = lambda n, x: calls.append(1) or original(n, x)
+        nets[0](rows)
+        nets[1](canvas)
+    finally:
+        layers.fused_batch_norm_relu = original
+    assert not calls, "a synchronised batch norm went through the local fused op"
+
+
 @pytest.mark.cuda
 def test_fused_canvas_batch_norm_on_cuda_under_bf16_autocast_and_compile():
     """Fused (eager and compiled) against torch's batch norm, both in bf16 under autocast:
