@@ -95,4 +95,15 @@ TORCH_LIBRARY(pillar_ext, m) {
   m.def(
       "batch_norm_relu_backward(Tensor grad_out, Tensor input, Tensor weight, Tensor bias, "
       "Tensor mean, Tensor invstd) -> (Tensor, Tensor, Tensor)");
+
+  // batch_norm_relu of the columns' concatenation of inputs [N, C_i] (one dtype and N),
+  // without making that concatenation: out [N, sum C_i]; weight, bias, mean, invstd
+  // [sum C_i]. Each input's columns are normalised on their own, as batch norm does.
+  m.def(
+      "batch_norm_relu_cat(Tensor[] inputs, Tensor weight, Tensor bias, float eps) -> (Tensor, "
+      "Tensor, Tensor)");
+  // (grad_inputs, one [N, C_i] per input, grad_weight [sum C_i], grad_bias [sum C_i]).
+  m.def(
+      "batch_norm_relu_cat_backward(Tensor grad_out, Tensor[] inputs, Tensor weight, Tensor bias, "
+      "Tensor mean, Tensor invstd) -> (Tensor[], Tensor, Tensor)");
 }

@@ -35,6 +35,8 @@ OP_NAMES = (
     "pillar_statistics",
     "batch_norm_relu",
     "batch_norm_relu_backward",
+    "batch_norm_relu_cat",
+    "batch_norm_relu_cat_backward",
 )
 
 

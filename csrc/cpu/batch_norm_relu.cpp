@@ -47,12 +47,11 @@ int64_t chunk_rows(int64_t chunk, int64_t rows) {
   return std::min(kChunkRows, rows - chunk * kChunkRows);
 }
 
+// x [n, c] contiguous; out rows out_ld apart (c for batch_norm_relu, the concatenation's
+// width for a segment of batch_norm_relu_cat); weight, bias, mean, invstd [c].
 template <typename scalar_t, typename acc_t>
-void forward_impl(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias, double eps,
-                  at::Tensor& out, at::Tensor& mean, at::Tensor& invstd) {
-  const int64_t n = x.size(0);
-  const int64_t c = x.size(1);
-  const scalar_t* x_p = x.data_ptr<scalar_t>();
+void forward_impl(const scalar_t* x_p, int64_t n, int64_t c, const acc_t* w_p, const acc_t* b_p,
+                  double eps, scalar_t* out_p, int64_t out_ld, acc_t* mean_p, acc_t* invstd_p) {
   const int64_t chunks = chunk_count(n);
 
   // 1. Welford per chunk and channel, in double.
@@ -79,8 +78,6 @@ void forward_impl(const at::Tensor& x, const at::Tensor& weight, const at::Tenso
   });
 
   // Chan's merge of the chunks, in chunk order, per channel.
-  acc_t* mean_p = mean.data_ptr<acc_t>();
-  acc_t* invstd_p = invstd.data_ptr<acc_t>();
   at::parallel_for(0, c, 16, [&](int64_t j0, int64_t j1) {
     for (int64_t j = j0; j < j1; ++j) {
       double count = 0, mu = 0, m2 = 0;
@@ -100,15 +97,12 @@ void forward_impl(const at::Tensor& x, const at::Tensor& weight, const at::Tenso
   });
 
   // 2. Apply: relu((x - mean) * scale + bias).
-  const acc_t* w_p = weight.data_ptr<acc_t>();
-  const acc_t* b_p = bias.data_ptr<acc_t>();
   std::vector<acc_t> scale(c);
   for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
-  scalar_t* out_p = out.data_ptr<scalar_t>();
   at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1; ++i) {
       const scalar_t* row = x_p + i * c;
-      scalar_t* dst = out_p + i * c;
+      scalar_t* dst = out_p + i * out_ld;
       for (int64_t j = 0; j < c; ++j) {
         const acc_t pre = bn_pre(static_cast<acc_t>(row[j]), mean_p[j], scale[j], b_p[j]);
         dst[j] = static_cast<scalar_t>(bn_relu(pre));
@@ -133,11 +127,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cpu(const at::Ten
   const at::Tensor x = input.contiguous();
   const at::Tensor w = weight.contiguous();
   const at::Tensor b = bias.contiguous();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_cpu",
-                                  [&] {
-                                    using acc_t = at::opmath_type<scalar_t>;
-                                    forward_impl<scalar_t, acc_t>(x, w, b, eps, out, mean, invstd);
-                                  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        forward_impl<scalar_t, acc_t>(x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+                                      b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
+                                      mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>());
+      });
   return {out, mean, invstd};
 }
 
@@ -158,18 +154,11 @@ inline void masked_gradient_row(const scalar_t* __restrict__ row, const scalar_t
   }
 }
 
+// grad_out rows go_ld apart (as forward_impl's out); x and grad_input [n, c] contiguous.
 template <typename scalar_t, typename acc_t>
-void backward_impl(const at::Tensor& go, const at::Tensor& x, const at::Tensor& weight,
-                   const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd,
-                   at::Tensor& grad_input, at::Tensor& grad_weight, at::Tensor& grad_bias) {
-  const int64_t n = x.size(0);
-  const int64_t c = x.size(1);
-  const scalar_t* x_p = x.data_ptr<scalar_t>();
-  const scalar_t* go_p = go.data_ptr<scalar_t>();
-  const acc_t* w_p = weight.data_ptr<acc_t>();
-  const acc_t* b_p = bias.data_ptr<acc_t>();
-  const acc_t* mean_p = mean.data_ptr<acc_t>();
-  const acc_t* invstd_p = invstd.data_ptr<acc_t>();
+void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int64_t n, int64_t c,
+                   const acc_t* w_p, const acc_t* b_p, const acc_t* mean_p, const acc_t* invstd_p,
+                   scalar_t* gi_p, acc_t* gw_p, acc_t* gb_p) {
   std::vector<acc_t> scale(c);
   for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
 
@@ -190,7 +179,7 @@ void backward_impl(const at::Tensor& go, const at::Tensor& x, const at::Tensor& 
       const int64_t count = chunk_rows(k, n);
       for (int64_t i = 0; i < count; ++i) {
         const scalar_t* row = x_p + (r0 + i) * c;
-        const scalar_t* grow = go_p + (r0 + i) * c;
+        const scalar_t* grow = go_p + (r0 + i) * go_ld;
         masked_gradient_row(row, grow, mean_p, scale.data(), b_p, c, row_g.data(),
                             row_centred.data());
         for (int64_t j = 0; j < c; ++j) {
@@ -205,8 +194,6 @@ void backward_impl(const at::Tensor& go, const at::Tensor& x, const at::Tensor& 
   // Merge in chunk order; the per-channel coefficients of
   // grad_input = scale * g - shift - slope * (x - mean), with
   // shift = scale * grad_bias / N and slope = scale * invstd * grad_weight / N.
-  acc_t* gw_p = grad_weight.data_ptr<acc_t>();
-  acc_t* gb_p = grad_bias.data_ptr<acc_t>();
   std::vector<acc_t> shift(c), slope(c);
   const double rows = static_cast<double>(n);
   for (int64_t j = 0; j < c; ++j) {
@@ -224,11 +211,10 @@ void backward_impl(const at::Tensor& go, const at::Tensor& x, const at::Tensor& 
   }
 
   // 2. grad_input, element-wise.
-  scalar_t* gi_p = grad_input.data_ptr<scalar_t>();
   at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1; ++i) {
       const scalar_t* row = x_p + i * c;
-      const scalar_t* grow = go_p + i * c;
+      const scalar_t* grow = go_p + i * go_ld;
       scalar_t* dst = gi_p + i * c;
       for (int64_t j = 0; j < c; ++j) {
         const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
@@ -258,11 +244,85 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cpu(
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_backward_cpu", [&] {
         using acc_t = at::opmath_type<scalar_t>;
-        backward_impl<scalar_t, acc_t>(go, x, weight.contiguous(), bias.contiguous(),
-                                       mean.contiguous(), invstd.contiguous(), grad_input,
-                                       grad_weight, grad_bias);
+        const at::Tensor w = weight.contiguous(), b = bias.contiguous();
+        const at::Tensor mu = mean.contiguous(), inv = invstd.contiguous();
+        backward_impl<scalar_t, acc_t>(go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c,
+                                       w.data_ptr<acc_t>(), b.data_ptr<acc_t>(),
+                                       mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
+                                       grad_input.data_ptr<scalar_t>(),
+                                       grad_weight.data_ptr<acc_t>(), grad_bias.data_ptr<acc_t>());
       });
   return {grad_input, grad_weight, grad_bias};
+}
+
+// batch_norm_relu_cat: each input is its own segment of the output's columns (and of
+// weight, bias, mean, invstd), normalised as batch_norm_relu would it, and written in place
+// into the concatenation.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cat_cpu(at::TensorList inputs,
+                                                                       const at::Tensor& weight,
+                                                                       const at::Tensor& bias,
+                                                                       double eps) {
+  const int64_t total = check_batch_norm_relu_cat_args(inputs, weight, bias, eps);
+  const at::Tensor& first = inputs[0];
+  const int64_t n = first.size(0);
+  const at::TensorOptions acc = first.options().dtype(batch_norm_acc_type(first.scalar_type()));
+  at::Tensor out = at::empty({n, total}, first.options());
+  at::Tensor mean = at::empty({total}, acc);
+  at::Tensor invstd = at::empty({total}, acc);
+  const at::Tensor w = weight.contiguous();
+  const at::Tensor b = bias.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, first.scalar_type(), "batch_norm_relu_cat_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        int64_t offset = 0;
+        for (const at::Tensor& input : inputs) {
+          const int64_t c = input.size(1);
+          if (c == 0) continue;
+          const at::Tensor x = input.contiguous();
+          forward_impl<scalar_t, acc_t>(
+              x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>() + offset,
+              b.data_ptr<acc_t>() + offset, eps, out.data_ptr<scalar_t>() + offset, total,
+              mean.data_ptr<acc_t>() + offset, invstd.data_ptr<acc_t>() + offset);
+          offset += c;
+        }
+      });
+  return {out, mean, invstd};
+}
+
+std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> batch_norm_relu_cat_backward_cpu(
+    const at::Tensor& grad_out, at::TensorList inputs, const at::Tensor& weight,
+    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
+  const int64_t total = check_batch_norm_relu_cat_backward_args(grad_out, inputs, weight, bias,
+                                                                mean, invstd);
+  const at::Tensor& first = inputs[0];
+  const int64_t n = first.size(0);
+  const at::TensorOptions acc = first.options().dtype(batch_norm_acc_type(first.scalar_type()));
+  std::vector<at::Tensor> grad_inputs;
+  for (const at::Tensor& input : inputs)
+    grad_inputs.push_back(at::empty(input.sizes(), first.options()));
+  at::Tensor grad_weight = at::empty({total}, acc);
+  at::Tensor grad_bias = at::empty({total}, acc);
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor w = weight.contiguous(), b = bias.contiguous();
+  const at::Tensor mu = mean.contiguous(), inv = invstd.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, first.scalar_type(), "batch_norm_relu_cat_backward_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        int64_t offset = 0;
+        for (size_t i = 0; i < inputs.size(); ++i) {
+          const int64_t c = inputs[i].size(1);
+          if (c == 0) continue;
+          const at::Tensor x = inputs[i].contiguous();
+          backward_impl<scalar_t, acc_t>(
+              go.data_ptr<scalar_t>() + offset, total, x.data_ptr<scalar_t>(), n, c,
+              w.data_ptr<acc_t>() + offset, b.data_ptr<acc_t>() + offset,
+              mu.data_ptr<acc_t>() + offset, inv.data_ptr<acc_t>() + offset,
+              grad_inputs[i].data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>() + offset,
+              grad_bias.data_ptr<acc_t>() + offset);
+          offset += c;
+        }
+      });
+  return {grad_inputs, grad_weight, grad_bias};
 }
 
 }  // namespace
@@ -271,4 +331,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cpu(
 TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
   m.impl("batch_norm_relu", &pillar_ext::batch_norm_relu_cpu);
   m.impl("batch_norm_relu_backward", &pillar_ext::batch_norm_relu_backward_cpu);
+  m.impl("batch_norm_relu_cat", &pillar_ext::batch_norm_relu_cat_cpu);
+  m.impl("batch_norm_relu_cat_backward", &pillar_ext::batch_norm_relu_cat_backward_cpu);
 }

@@ -42,6 +42,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <tuple>
+#include <vector>
 
 #include "../batch_norm_relu_args.h"
 #include "launch.cuh"
@@ -290,7 +291,7 @@ template <typename scalar_t, typename acc_t, int VEC>
 __global__ void __launch_bounds__(kThreads)
     apply_kernel(const scalar_t* __restrict__ x, int64_t rows, int64_t channels,
                  const acc_t* __restrict__ mean, const acc_t* __restrict__ scale,
-                 const acc_t* __restrict__ bias, scalar_t* __restrict__ out) {
+                 const acc_t* __restrict__ bias, scalar_t* __restrict__ out, int64_t out_ld) {
   const int64_t v = static_cast<int64_t>(blockIdx.y) * blockDim.x + threadIdx.x;
   if (v >= channels / VEC) return;
   const int64_t c0 = v * VEC;
@@ -319,7 +320,7 @@ __global__ void __launch_bounds__(kThreads)
         const acc_t pre = bn_pre(static_cast<acc_t>(p[u].v[j]), mu[j], k[j], b[j]);
         o.v[j] = static_cast<scalar_t>(bn_relu(pre));
       }
-      *reinterpret_cast<Pack<scalar_t, VEC>*>(out + row * channels + c0) = o;
+      *reinterpret_cast<Pack<scalar_t, VEC>*>(out + row * out_ld + c0) = o;
     }
   }
 }
@@ -327,11 +328,12 @@ __global__ void __launch_bounds__(kThreads)
 // Pass 4. Dynamic shared memory: 2 * VEC acc_t per thread.
 template <typename scalar_t, typename acc_t, int VEC>
 __global__ void __launch_bounds__(kThreads)
-    backward_partials_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ x,
-                             int64_t rows, int64_t channels, int64_t rows_per_block,
-                             const acc_t* __restrict__ weight, const acc_t* __restrict__ bias,
-                             const acc_t* __restrict__ mean, const acc_t* __restrict__ invstd,
-                             acc_t* __restrict__ part_g, acc_t* __restrict__ part_gx) {
+    backward_partials_kernel(const scalar_t* __restrict__ grad_out, int64_t go_ld,
+                             const scalar_t* __restrict__ x, int64_t rows, int64_t channels,
+                             int64_t rows_per_block, const acc_t* __restrict__ weight,
+                             const acc_t* __restrict__ bias, const acc_t* __restrict__ mean,
+                             const acc_t* __restrict__ invstd, acc_t* __restrict__ part_g,
+                             acc_t* __restrict__ part_gx) {
   extern __shared__ __align__(16) unsigned char shared_raw[];
   acc_t* shared = reinterpret_cast<acc_t*>(shared_raw);
   const int tx = threadIdx.x, ty = threadIdx.y, bx = blockDim.x, by = blockDim.y;
@@ -359,7 +361,7 @@ __global__ void __launch_bounds__(kThreads)
         const int64_t row = r + int64_t(u) * by;
         if (row < r1) {
           px[u] = load_pack<scalar_t, VEC>(x + row * channels + c0);
-          pg[u] = load_pack<scalar_t, VEC>(grad_out + row * channels + c0);
+          pg[u] = load_pack<scalar_t, VEC>(grad_out + row * go_ld + c0);
         }
       }
 #pragma unroll
@@ -458,10 +460,10 @@ __global__ void __launch_bounds__(kFinalizeChannels* kFinalizeLanes)
 // Pass 6.
 template <typename scalar_t, typename acc_t, int VEC, int UNROLL>
 __global__ void __launch_bounds__(kThreads)
-    backward_apply_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ x,
-                          int64_t rows, int64_t channels, const acc_t* __restrict__ mean,
-                          const acc_t* __restrict__ bias, const acc_t* __restrict__ coef,
-                          scalar_t* __restrict__ grad_input) {
+    backward_apply_kernel(const scalar_t* __restrict__ grad_out, int64_t go_ld,
+                          const scalar_t* __restrict__ x, int64_t rows, int64_t channels,
+                          const acc_t* __restrict__ mean, const acc_t* __restrict__ bias,
+                          const acc_t* __restrict__ coef, scalar_t* __restrict__ grad_input) {
   const int64_t v = static_cast<int64_t>(blockIdx.y) * blockDim.x + threadIdx.x;
   if (v >= channels / VEC) return;
   const int64_t c0 = v * VEC;
@@ -482,7 +484,7 @@ __global__ void __launch_bounds__(kThreads)
       const int64_t row = r + u * stride;
       if (row < rows) {
         px[u] = load_pack<scalar_t, VEC>(x + row * channels + c0);
-        pg[u] = load_pack<scalar_t, VEC>(grad_out + row * channels + c0);
+        pg[u] = load_pack<scalar_t, VEC>(grad_out + row * go_ld + c0);
       }
     }
 #pragma unroll
@@ -502,72 +504,103 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
+// One segment's pointers: x [n, c] contiguous; out (forward) or grad_out (backward) with
+// rows `ld` apart (c for batch_norm_relu, the concatenation's width for a segment of
+// batch_norm_relu_cat); the per-channel vectors [c] at the segment's offset.
 template <typename scalar_t, typename acc_t, int VEC>
-void forward_launch(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
-                    double eps, at::Tensor& out, at::Tensor& mean, at::Tensor& invstd,
-                    cudaStream_t stream) {
-  const int64_t n = x.size(0);
-  const int64_t c = x.size(1);
+void forward_launch(const at::Tensor& like, const scalar_t* x, int64_t n, int64_t c,
+                    const acc_t* weight, const acc_t* bias, double eps, scalar_t* out, int64_t ld,
+                    acc_t* mean, acc_t* invstd, cudaStream_t stream) {
   const ChannelLayout l = channel_layout(c, VEC);
   const dim3 block(l.bx, l.by);
   const int threads = l.bx * l.by;
   const size_t shared = sizeof(acc_t) * threads * (2 * VEC + 1);
   const auto stats = stats_partials_kernel<scalar_t, acc_t, VEC>;
   const auto apply = apply_kernel<scalar_t, acc_t, VEC>;
-  const RowBlocks rb = row_blocks(n, l, resident_blocks(stats, x, threads, shared));
-  const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, x, threads, 0), kUnroll);
-  at::Tensor part = at::empty({2, rb.count, c}, mean.options());
-  at::Tensor scale = at::empty({c}, mean.options());
+  const RowBlocks rb = row_blocks(n, l, resident_blocks(stats, like, threads, shared));
+  const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, like, threads, 0), kUnroll);
+  const at::TensorOptions acc = like.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
+  at::Tensor part = at::empty({2, rb.count, c}, acc);
+  at::Tensor scale = at::empty({c}, acc);
   acc_t* part_p = part.data_ptr<acc_t>();
   stats<<<dim3(static_cast<unsigned>(rb.count), l.groups), block, shared, stream>>>(
-      x.data_ptr<scalar_t>(), n, c, rb.rows_per_block, part_p, part_p + rb.count * c);
+      x, n, c, rb.rows_per_block, part_p, part_p + rb.count * c);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   stats_finalize_kernel<acc_t><<<dim3(static_cast<unsigned>(ceil_div(c, kFinalizeChannels))),
                                  dim3(kFinalizeChannels, kFinalizeLanes), 0, stream>>>(
-      part_p, part_p + rb.count * c, rb.count, rb.rows_per_block, n, c, eps,
-      weight.data_ptr<acc_t>(), mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(),
+      part_p, part_p + rb.count * c, rb.count, rb.rows_per_block, n, c, eps, weight, mean, invstd,
       scale.data_ptr<acc_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
-  apply<<<apply_blocks, block, 0, stream>>>(x.data_ptr<scalar_t>(), n, c, mean.data_ptr<acc_t>(),
-                                            scale.data_ptr<acc_t>(), bias.data_ptr<acc_t>(),
-                                            out.data_ptr<scalar_t>());
+  apply<<<apply_blocks, block, 0, stream>>>(x, n, c, mean, scale.data_ptr<acc_t>(), bias, out, ld);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 template <typename scalar_t, typename acc_t, int VEC>
-void backward_launch(const at::Tensor& go, const at::Tensor& x, const at::Tensor& weight,
-                     const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd,
-                     at::Tensor& grad_input, at::Tensor& grad_weight, at::Tensor& grad_bias,
-                     cudaStream_t stream) {
-  const int64_t n = x.size(0);
-  const int64_t c = x.size(1);
+void backward_launch(const at::Tensor& like, const scalar_t* go, int64_t ld, const scalar_t* x,
+                     int64_t n, int64_t c, const acc_t* weight, const acc_t* bias,
+                     const acc_t* mean, const acc_t* invstd, scalar_t* grad_input,
+                     acc_t* grad_weight, acc_t* grad_bias, cudaStream_t stream) {
   const ChannelLayout l = channel_layout(c, VEC);
   const dim3 block(l.bx, l.by);
   const int threads = l.bx * l.by;
   const size_t shared = sizeof(acc_t) * threads * 2 * VEC;
   const auto partials = backward_partials_kernel<scalar_t, acc_t, VEC>;
   const auto apply = backward_apply_kernel<scalar_t, acc_t, VEC, kBackwardApplyUnroll>;
-  const RowBlocks rb = row_blocks(n, l, resident_blocks(partials, x, threads, shared));
-  const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, x, threads, 0),
+  const RowBlocks rb = row_blocks(n, l, resident_blocks(partials, like, threads, shared));
+  const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, like, threads, 0),
                                        kBackwardApplyUnroll);
-  at::Tensor part = at::empty({2, rb.count, c}, mean.options());
-  at::Tensor coef = at::empty({3, c}, mean.options());
+  const at::TensorOptions acc = like.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
+  at::Tensor part = at::empty({2, rb.count, c}, acc);
+  at::Tensor coef = at::empty({3, c}, acc);
   acc_t* part_p = part.data_ptr<acc_t>();
   partials<<<dim3(static_cast<unsigned>(rb.count), l.groups), block, shared, stream>>>(
-      go.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), n, c, rb.rows_per_block,
-      weight.data_ptr<acc_t>(), bias.data_ptr<acc_t>(), mean.data_ptr<acc_t>(),
-      invstd.data_ptr<acc_t>(), part_p, part_p + rb.count * c);
+      go, ld, x, n, c, rb.rows_per_block, weight, bias, mean, invstd, part_p,
+      part_p + rb.count * c);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   backward_finalize_kernel<acc_t><<<dim3(static_cast<unsigned>(ceil_div(c, kFinalizeChannels))),
                                     dim3(kFinalizeChannels, kFinalizeLanes), 0, stream>>>(
-      part_p, part_p + rb.count * c, rb.count, n, c, weight.data_ptr<acc_t>(),
-      invstd.data_ptr<acc_t>(), grad_weight.data_ptr<acc_t>(), grad_bias.data_ptr<acc_t>(),
+      part_p, part_p + rb.count * c, rb.count, n, c, weight, invstd, grad_weight, grad_bias,
       coef.data_ptr<acc_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
-  apply<<<apply_blocks, block, 0, stream>>>(
-      go.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), n, c, mean.data_ptr<acc_t>(),
-      bias.data_ptr<acc_t>(), coef.data_ptr<acc_t>(), grad_input.data_ptr<scalar_t>());
+  apply<<<apply_blocks, block, 0, stream>>>(go, ld, x, n, c, mean, bias, coef.data_ptr<acc_t>(),
+                                            grad_input);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// Whether a segment's rows allow the 16-byte vector: c and the row stride ld multiples of
+// it, and both tensors' segment starts 16-byte aligned.
+template <typename scalar_t>
+bool vectorised(int64_t c, int64_t ld, const void* a, const void* b) {
+  constexpr int kVec = 16 / static_cast<int>(sizeof(scalar_t));
+  return ld % kVec == 0 && vector_width<scalar_t>(c, a, b) == kVec;
+}
+
+template <typename scalar_t, typename acc_t>
+void forward_segment(const at::Tensor& like, const scalar_t* x, int64_t n, int64_t c,
+                     const acc_t* weight, const acc_t* bias, double eps, scalar_t* out, int64_t ld,
+                     acc_t* mean, acc_t* invstd, cudaStream_t stream) {
+  constexpr int kVec = 16 / sizeof(scalar_t);
+  if (vectorised<scalar_t>(c, ld, x, out))
+    forward_launch<scalar_t, acc_t, kVec>(like, x, n, c, weight, bias, eps, out, ld, mean, invstd,
+                                          stream);
+  else
+    forward_launch<scalar_t, acc_t, 1>(like, x, n, c, weight, bias, eps, out, ld, mean, invstd,
+                                       stream);
+}
+
+template <typename scalar_t, typename acc_t>
+void backward_segment(const at::Tensor& like, const scalar_t* go, int64_t ld, const scalar_t* x,
+                      int64_t n, int64_t c, const acc_t* weight, const acc_t* bias,
+                      const acc_t* mean, const acc_t* invstd, scalar_t* grad_input,
+                      acc_t* grad_weight, acc_t* grad_bias, cudaStream_t stream) {
+  constexpr int kVec = 16 / sizeof(scalar_t);
+  // grad_input is fresh from the allocator (aligned); x and grad_out decide.
+  if (vectorised<scalar_t>(c, ld, x, go))
+    backward_launch<scalar_t, acc_t, kVec>(like, go, ld, x, n, c, weight, bias, mean, invstd,
+                                           grad_input, grad_weight, grad_bias, stream);
+  else
+    backward_launch<scalar_t, acc_t, 1>(like, go, ld, x, n, c, weight, bias, mean, invstd,
+                                        grad_input, grad_weight, grad_bias, stream);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Tensor& input,
@@ -591,11 +624,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Te
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_cuda", [&] {
         using acc_t = at::opmath_type<scalar_t>;
-        constexpr int kVec = 16 / sizeof(scalar_t);
-        if (vector_width<scalar_t>(c, x.data_ptr(), nullptr) == kVec)
-          forward_launch<scalar_t, acc_t, kVec>(x, w, b, eps, out, mean, invstd, stream);
-        else
-          forward_launch<scalar_t, acc_t, 1>(x, w, b, eps, out, mean, invstd, stream);
+        forward_segment<scalar_t, acc_t>(x, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+                                         b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
+                                         mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(), stream);
       });
   return {out, mean, invstd};
 }
@@ -623,15 +654,87 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cuda(
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_backward_cuda", [&] {
         using acc_t = at::opmath_type<scalar_t>;
-        constexpr int kVec = 16 / sizeof(scalar_t);
-        if (vector_width<scalar_t>(c, x.data_ptr(), go.data_ptr()) == kVec)
-          backward_launch<scalar_t, acc_t, kVec>(go, x, w, b, mu, inv, grad_input, grad_weight,
-                                                 grad_bias, stream);
-        else
-          backward_launch<scalar_t, acc_t, 1>(go, x, w, b, mu, inv, grad_input, grad_weight,
-                                              grad_bias, stream);
+        backward_segment<scalar_t, acc_t>(
+            x, go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+            b.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
+            grad_input.data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>(),
+            grad_bias.data_ptr<acc_t>(), stream);
       });
   return {grad_input, grad_weight, grad_bias};
+}
+
+// batch_norm_relu_cat: each input is its own segment of the output's columns (and of
+// weight, bias, mean, invstd), normalised as batch_norm_relu would it, and written into
+// the concatenation in place (the apply pass's stores take the concatenation's row stride).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cat_cuda(at::TensorList inputs,
+                                                                        const at::Tensor& weight,
+                                                                        const at::Tensor& bias,
+                                                                        double eps) {
+  const int64_t total = check_batch_norm_relu_cat_args(inputs, weight, bias, eps);
+  const at::Tensor& first = inputs[0];
+  c10::cuda::CUDAGuard guard(first.device());
+  const int64_t n = first.size(0);
+  const at::TensorOptions acc = first.options().dtype(batch_norm_acc_type(first.scalar_type()));
+  at::Tensor out = at::empty({n, total}, first.options());
+  at::Tensor mean = at::empty({total}, acc);
+  at::Tensor invstd = at::empty({total}, acc);
+  const at::Tensor w = weight.contiguous();
+  const at::Tensor b = bias.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, first.scalar_type(), "batch_norm_relu_cat_cuda", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        int64_t offset = 0;
+        for (const at::Tensor& input : inputs) {
+          const int64_t c = input.size(1);
+          if (c == 0) continue;
+          const at::Tensor x = input.contiguous();
+          forward_segment<scalar_t, acc_t>(
+              x, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>() + offset,
+              b.data_ptr<acc_t>() + offset, eps, out.data_ptr<scalar_t>() + offset, total,
+              mean.data_ptr<acc_t>() + offset, invstd.data_ptr<acc_t>() + offset, stream);
+          offset += c;
+        }
+      });
+  return {out, mean, invstd};
+}
+
+std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor> batch_norm_relu_cat_backward_cuda(
+    const at::Tensor& grad_out, at::TensorList inputs, const at::Tensor& weight,
+    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
+  const int64_t total = check_batch_norm_relu_cat_backward_args(grad_out, inputs, weight, bias,
+                                                                mean, invstd);
+  const at::Tensor& first = inputs[0];
+  c10::cuda::CUDAGuard guard(first.device());
+  const int64_t n = first.size(0);
+  const at::TensorOptions acc = first.options().dtype(batch_norm_acc_type(first.scalar_type()));
+  std::vector<at::Tensor> grad_inputs;
+  for (const at::Tensor& input : inputs)
+    grad_inputs.push_back(at::empty(input.sizes(), first.options()));
+  at::Tensor grad_weight = at::empty({total}, acc);
+  at::Tensor grad_bias = at::empty({total}, acc);
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor w = weight.contiguous(), b = bias.contiguous();
+  const at::Tensor mu = mean.contiguous(), inv = invstd.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, first.scalar_type(), "batch_norm_relu_cat_backward_cuda", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        int64_t offset = 0;
+        for (size_t i = 0; i < inputs.size(); ++i) {
+          const int64_t c = inputs[i].size(1);
+          if (c == 0) continue;
+          const at::Tensor x = inputs[i].contiguous();
+          backward_segment<scalar_t, acc_t>(
+              x, go.data_ptr<scalar_t>() + offset, total, x.data_ptr<scalar_t>(), n, c,
+              w.data_ptr<acc_t>() + offset, b.data_ptr<acc_t>() + offset,
+              mu.data_ptr<acc_t>() + offset, inv.data_ptr<acc_t>() + offset,
+              grad_inputs[i].data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>() + offset,
+              grad_bias.data_ptr<acc_t>() + offset, stream);
+          offset += c;
+        }
+      });
+  return {grad_inputs, grad_weight, grad_bias};
 }
 
 }  // namespace
@@ -640,4 +743,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cuda(
 TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) {
   m.impl("batch_norm_relu", &pillar_ext::batch_norm_relu_cuda);
   m.impl("batch_norm_relu_backward", &pillar_ext::batch_norm_relu_backward_cuda);
+  m.impl("batch_norm_relu_cat", &pillar_ext::batch_norm_relu_cat_cuda);
+  m.impl("batch_norm_relu_cat_backward", &pillar_ext::batch_norm_relu_cat_backward_cuda);
 }

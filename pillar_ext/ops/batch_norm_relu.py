@@ -9,7 +9,11 @@ import torch
 
 from .. import _loader
 from .._loader import use_compiled
-from ..reference.batch_norm_relu import accumulation_dtype, batch_norm_relu_reference
+from ..reference.batch_norm_relu import (
+    accumulation_dtype,
+    batch_norm_relu_cat_reference,
+    batch_norm_relu_reference,
+)
 from ._checks import FLOAT_DTYPES, check_same_device, check_tensor
 
 
@@ -73,25 +77,85 @@ def batch_norm_relu(
             "input: training statistics need at least 2 rows (as torch's BatchNorm refuses 1 value "
             f"per channel), got shape {tuple(input.shape)}"
         )
-    acc = accumulation_dtype(input.dtype)
-    allowed = (torch.float64, torch.float32) if acc == torch.float64 else (torch.float32,)
-    channels = input.shape[1]
-    for name, value in (("weight", weight), ("bias", bias)):
-        check_tensor(name, value, dims=1, dtypes=allowed)
-        if value.shape[0] != channels:
-            raise ValueError(
-                f"{name} must have shape [C] = [{channels}] (the columns of input), got {tuple(value.shape)}"
-            )
-    check_same_device(input=input, weight=weight, bias=bias)
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps < 0:
-        raise ValueError(f"eps must be a finite float >= 0, got {eps!r}")
-    eps = float(eps)
-    weight = weight.to(acc)  # no-op unless float32 with float64 input
-    bias = bias.to(acc)
+    weight, bias, eps = _checked_parameters(input, weight, bias, eps, input.shape[1], "the columns of input")
     input = input.contiguous()
     if use_compiled("batch_norm_relu", input.device):
         return torch.ops.pillar_ext.batch_norm_relu(input, weight, bias, eps)
     return batch_norm_relu_reference(input, weight, bias, eps)
+
+
+def _checked_parameters(
+    like: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float, channels: int, columns: str
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """``weight`` and ``bias`` checked against ``channels`` (``columns`` says which) and cast
+    to the accumulation dtype of ``like`` (the input); ``eps`` checked, as a float."""
+    acc = accumulation_dtype(like.dtype)
+    allowed = (torch.float64, torch.float32) if acc == torch.float64 else (torch.float32,)
+    for name, value in (("weight", weight), ("bias", bias)):
+        check_tensor(name, value, dims=1, dtypes=allowed)
+        if value.shape[0] != channels:
+            raise ValueError(f"{name} must have shape [C] = [{channels}] ({columns}), got {tuple(value.shape)}")
+    check_same_device(input=like, weight=weight, bias=bias)
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps < 0:
+        raise ValueError(f"eps must be a finite float >= 0, got {eps!r}")
+    # The casts are no-ops unless float32 with float64 input.
+    return weight.to(acc), bias.to(acc), float(eps)
+
+
+def batch_norm_relu_cat(
+    inputs: list[torch.Tensor] | tuple[torch.Tensor, ...],
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    eps: float = 1e-5,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`batch_norm_relu` of ``torch.cat(inputs, dim=1)``, without making that
+    concatenation: each input's columns are normalised on their own (as batch norm does any
+    column) and written straight into their place in ``out``.
+
+    For a layer that concatenates several branches, each through its own BatchNorm + ReLU,
+    and multiplies the result by one matrix (the view CNNs' upsampled stages before the
+    fusion's first layer): one ``[N, sum C_i]`` matrix product then replaces a product per
+    branch and the sums of their results, forward and backward.
+
+    Args:
+        inputs: one or more ``[N, C_i]`` tensors of one floating dtype, one N >= 2 and one
+            device (each made contiguous first if it is not).
+        weight, bias: ``[sum C_i]``, the branches' parameters concatenated in input order;
+            dtype rules as :func:`batch_norm_relu`.
+        eps: as :func:`batch_norm_relu`.
+
+    Returns:
+        ``(out [N, sum C_i], mean [sum C_i], invstd [sum C_i])``, equal to
+        ``batch_norm_relu(torch.cat(inputs, 1), weight, bias, eps)`` (the same kernels per
+        segment, so the same roundings). ``out`` is differentiable for every input, weight
+        and bias; each input's gradient is its own contiguous ``[N, C_i]``.
+
+    Raises:
+        ValueError: for an empty list, an input that is not a 2-D floating tensor, inputs
+            that differ in N, dtype or device, and the cases of :func:`batch_norm_relu`.
+    """
+    if isinstance(inputs, torch.Tensor) or not isinstance(inputs, (list, tuple)) or not inputs:
+        raise ValueError("inputs must be a non-empty list of [N, C_i] tensors")
+    first = inputs[0]
+    for i, value in enumerate(inputs):
+        check_tensor(f"inputs[{i}]", value, dims=2, dtypes=FLOAT_DTYPES)
+        if value.shape[0] != first.shape[0] or value.dtype != first.dtype:
+            raise ValueError(
+                f"inputs[{i}] must have the rows and dtype of inputs[0] ({first.shape[0]}, {first.dtype}), "
+                f"got shape {tuple(value.shape)} and {value.dtype}"
+            )
+        check_same_device(**{"inputs[0]": first, f"inputs[{i}]": value})
+    if first.shape[0] < 2:
+        raise ValueError(
+            "inputs: training statistics need at least 2 rows (as torch's BatchNorm refuses 1 value "
+            f"per channel), got {first.shape[0]}"
+        )
+    total = sum(value.shape[1] for value in inputs)
+    weight, bias, eps = _checked_parameters(first, weight, bias, eps, total, "the summed columns of inputs")
+    inputs = [value.contiguous() for value in inputs]
+    if use_compiled("batch_norm_relu_cat", first.device):
+        return torch.ops.pillar_ext.batch_norm_relu_cat(inputs, weight, bias, eps)
+    return batch_norm_relu_cat_reference(inputs, weight, bias, eps)
 
 
 # Fake kernels (shapes for torch.compile and meta tensors) and autograd of the compiled op.
@@ -139,4 +203,54 @@ if _loader.LOADED and hasattr(torch.ops.pillar_ext, "batch_norm_relu"):
 
     torch.library.register_autograd(
         "pillar_ext::batch_norm_relu", _batch_norm_relu_backward, setup_context=_batch_norm_relu_setup_context
+    )
+
+
+if _loader.LOADED and hasattr(torch.ops.pillar_ext, "batch_norm_relu_cat"):
+
+    @torch.library.register_fake("pillar_ext::batch_norm_relu_cat")
+    def _batch_norm_relu_cat_fake(inputs, weight, bias, eps):
+        first = inputs[0]
+        acc = accumulation_dtype(first.dtype)
+        total = sum(value.shape[1] for value in inputs)
+        return (
+            first.new_empty((first.shape[0], total)),
+            first.new_empty((total,), dtype=acc),
+            first.new_empty((total,), dtype=acc),
+        )
+
+    @torch.library.register_fake("pillar_ext::batch_norm_relu_cat_backward")
+    def _batch_norm_relu_cat_backward_fake(grad_out, inputs, weight, bias, mean, invstd):
+        total = mean.shape[0]
+        return [value.new_empty(value.shape) for value in inputs], mean.new_empty((total,)), mean.new_empty((total,))
+
+    def _batch_norm_relu_cat_setup_context(ctx, inputs, output):
+        tensors, weight, bias, _ = inputs
+        _, mean, invstd = output
+        ctx.count = len(tensors)
+        ctx.save_for_backward(*tensors, weight, bias, mean, invstd)
+        ctx.mark_non_differentiable(mean, invstd)
+        ctx.set_materialize_grads(False)
+
+    def _batch_norm_relu_cat_backward(ctx, grad_out, _grad_mean, _grad_invstd):
+        if grad_out is None:  # out took no gradient: nothing flows back
+            return [None] * ctx.count, None, None, None
+        saved = ctx.saved_tensors
+        tensors, (weight, bias, mean, invstd) = list(saved[: ctx.count]), saved[ctx.count :]
+        grad_inputs, grad_weight, grad_bias = torch.ops.pillar_ext.batch_norm_relu_cat_backward(
+            grad_out.contiguous(), tensors, weight, bias, mean, invstd
+        )
+        needs = ctx.needs_input_grad
+        # needs[0] holds one flag per input of the list.
+        return (
+            [grad if need else None for grad, need in zip(grad_inputs, needs[0])],
+            grad_weight if needs[1] else None,
+            grad_bias if needs[2] else None,
+            None,
+        )
+
+    torch.library.register_autograd(
+        "pillar_ext::batch_norm_relu_cat",
+        _batch_norm_relu_cat_backward,
+        setup_context=_batch_norm_relu_cat_setup_context,
     )

@@ -69,3 +69,12 @@ def batch_norm_relu_backward_reference(
     grad_weight = (g * xhat).sum(dim=0)
     grad_input = weight * invstd * (g - grad_bias / n - xhat * grad_weight / n)
     return grad_input.to(input.dtype), grad_weight, grad_bias
+
+
+def batch_norm_relu_cat_reference(
+    inputs: list[torch.Tensor], weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``batch_norm_relu`` of the columns' concatenation of ``inputs`` (each ``[N, C_i]``):
+    batch norm normalises each column on its own, so this is the concatenation made, then
+    normalised. ``weight``, ``bias`` and the returned statistics are ``[sum C_i]``."""
+    return batch_norm_relu_reference(torch.cat(list(inputs), dim=1), weight, bias, eps)
