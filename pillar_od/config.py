@@ -624,6 +624,13 @@ class TrainConfig:
     # Off by default until measured (docs/benchmarks.md): the choice may differ between
     # runs, so two runs (or a run and its resumed piece) need not agree bit for bit.
     cudnn_benchmark: bool = False
+    # The view CNNs' upsampled branches normalised by one op that writes their concatenation
+    # (pillar_ext.batch_norm_relu_cat), multiplied by the fusion's first layer as one matrix
+    # product instead of one per branch summed (pillar_od.model.layers.normalised_cell_linear).
+    # Where the fused batch norm applies (CUDA training) and the fusion's first layer acts
+    # before the gather; the same result up to float rounding. Off by default until measured
+    # on a GPU (docs/benchmarks.md).
+    branch_norm_cat: bool = False
     # The detection task's targets assigned in the DataLoader's workers, on the CPU, for
     # the tasks whose targets do not depend on the forward (DetectionTask.
     # targets_before_forward): the step then launches none of their kernels and has no

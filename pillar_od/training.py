@@ -62,6 +62,7 @@ from .distributed import (
 from .ema import ModelEMA, warn_if_too_short
 from .evaluation import EvalResult, evaluate_detector
 from .model import PillarOD, PointRange, output_grid
+from .model.view_net import set_branch_norm_cat
 from .progress import Progress
 from .schedule import TimeBudget, WarmupCosine
 from .task import DetectionTask, build_task
@@ -316,6 +317,7 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
     if dist.distributed:
         model = cast(PillarOD, convert_sync_batchnorm(model, device))  # converts the BatchNorms inside, in place
     model.channels_last = tc.channels_last
+    set_branch_norm_cat(model, tc.branch_norm_cat)
     # Module.to takes memory_format (torch's overloads for it omit the keyword).
     model = model.to(device, memory_format=torch.channels_last if tc.channels_last else torch.contiguous_format)  # type: ignore[call-overload]
     ema = ModelEMA(model, tc.ema_decay)

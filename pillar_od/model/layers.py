@@ -179,20 +179,68 @@ def fused_batch_norm_relu(norm: nn.modules.batchnorm._BatchNorm, x: torch.Tensor
     batch count advance as torch's batch norm advances them (momentum, or the cumulative
     average when ``momentum`` is None; the unbiased batch variance)."""
     out, mean, invstd = pillar_ext.batch_norm_relu(x, norm.weight, norm.bias, eps=norm.eps)
-    if norm.training and norm.track_running_stats and norm.running_mean is not None:
-        with torch.no_grad():
-            assert norm.num_batches_tracked is not None and norm.running_var is not None
-            norm.num_batches_tracked.add_(1)
-            factor: float | torch.Tensor = norm.momentum if norm.momentum is not None else 0.0
-            if norm.momentum is None:  # the weight as a tensor on the device: no read-back
-                factor = norm.num_batches_tracked.to(mean.dtype).reciprocal()
-            # The biased variance back from invstd = 1 / sqrt(var + eps) (the op's saved
-            # statistic, as torch's own batch norm saves it), then made unbiased.
-            n = x.shape[0]
-            variance = (invstd.double().pow(-2) - norm.eps).clamp_min(0) * (n / (n - 1))
-            norm.running_mean.lerp_(mean.to(norm.running_mean.dtype), factor)
-            norm.running_var.lerp_(variance.to(norm.running_var.dtype), factor)
+    _advance_running_statistics(norm, mean, invstd, x.shape[0])
     return out
+
+
+def _advance_running_statistics(
+    norm: nn.modules.batchnorm._BatchNorm, mean: torch.Tensor, invstd: torch.Tensor, rows: int
+) -> None:
+    """``norm``'s running statistics and batch count after a training batch of ``rows`` rows
+    with these batch statistics, as torch's batch norm advances them."""
+    if not (norm.training and norm.track_running_stats and norm.running_mean is not None):
+        return
+    with torch.no_grad():
+        assert norm.num_batches_tracked is not None and norm.running_var is not None
+        norm.num_batches_tracked.add_(1)
+        factor: float | torch.Tensor = norm.momentum if norm.momentum is not None else 0.0
+        if norm.momentum is None:  # the weight as a tensor on the device: no read-back
+            factor = norm.num_batches_tracked.to(mean.dtype).reciprocal()
+        # The biased variance back from invstd = 1 / sqrt(var + eps) (the op's saved
+        # statistic, as torch's own batch norm saves it), then made unbiased.
+        variance = (invstd.double().pow(-2) - norm.eps).clamp_min(0) * (rows / (rows - 1))
+        norm.running_mean.lerp_(mean.to(norm.running_mean.dtype), factor)
+        norm.running_var.lerp_(variance.to(norm.running_var.dtype), factor)
+
+
+def fuses_branch_norms(norms: Sequence[nn.Module], parts: Sequence[torch.Tensor], fused: Sequence[bool | None]) -> bool:
+    """Whether :func:`normalised_cell_linear` can take the canvases ``parts`` with their
+    batch norms ``norms``: each pair as :func:`batch_norm_relu_2d` would fuse it (a
+    channels-last canvas, :func:`fuses_batch_norm` with that layer's ``fused`` flag), all
+    of one shape but channels, dtype and ``eps`` (the op normalises them in one call)."""
+    first = parts[0]
+    return all(
+        isinstance(norm, (nn.BatchNorm1d, nn.BatchNorm2d))
+        and part.dim() == 4
+        and part.is_contiguous(memory_format=torch.channels_last)
+        and (part.shape[0], part.shape[2], part.shape[3]) == (first.shape[0], first.shape[2], first.shape[3])
+        and part.dtype == first.dtype
+        and norm.eps == cast(nn.BatchNorm2d, norms[0]).eps
+        and fuses_batch_norm(norm, part, flag)
+        for norm, part, flag in zip(norms, parts, fused)
+    )
+
+
+def normalised_cell_linear(
+    norms: Sequence[nn.BatchNorm2d], parts: Sequence[torch.Tensor], weight: torch.Tensor
+) -> torch.Tensor:
+    """``cell_linear([relu(norm(part)) ...], weight.split(...))`` (``[B, K, H, W]``) for
+    channels-last canvases ``parts [B, C_k, H, W]`` that :func:`fuses_branch_norms` allows:
+    the branches' batch norms + ReLU write one ``[B * H * W, sum C_k]`` matrix
+    (:func:`pillar_ext.batch_norm_relu_cat`), and ``weight [K, sum C_k]`` multiplies it in
+    one product. Against a product per branch summed in place, the canvas-sized sum is
+    written once instead of read and written once per further branch, forward and
+    backward, and the weight gradient is one product too. Each norm's running statistics
+    advance as its own batch norm would advance them."""
+    b, _, h, w = parts[0].shape
+    rows = [part.permute(0, 2, 3, 1).reshape(b * h * w, part.shape[1]) for part in parts]
+    gamma = torch.cat([cast(torch.Tensor, norm.weight) for norm in norms])
+    beta = torch.cat([cast(torch.Tensor, norm.bias) for norm in norms])
+    out, mean, invstd = pillar_ext.batch_norm_relu_cat(rows, gamma, beta, eps=norms[0].eps)
+    sizes = [part.shape[1] for part in parts]
+    for norm, m, s in zip(norms, mean.split(sizes), invstd.split(sizes)):
+        _advance_running_statistics(norm, m, s, b * h * w)
+    return (out @ weight.t()).reshape(b, h, w, -1).permute(0, 3, 1, 2)
 
 
 _FUSED_FLAG = "fused_batch_norm"

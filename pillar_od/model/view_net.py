@@ -9,11 +9,13 @@ from ours are :class:`ViewNetConfig` keys (docs/fidelity.md).
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
 from ..config import ViewNetConfig
-from .layers import batch_norm_relu_2d, cell_linear, upsample
+from .layers import LayerBNReLU, batch_norm_relu_2d, cell_linear, fuses_branch_norms, normalised_cell_linear, upsample
 
 
 class BasicBlock(nn.Module):
@@ -83,6 +85,11 @@ class ViewNet(nn.Module):
             nn.Conv2d(concatenated, config.fuse_channels, 3, padding=1) if config.fuse_channels else nn.Identity()
         )
         self.out_channels = config.out_channels
+        # The upsampled branches' batch norms + ReLU as one op writing their concatenation,
+        # which the fusion's first layer then multiplies in one product
+        # (layers.normalised_cell_linear), where the fused batch norm applies. Off unless
+        # set (train.branch_norm_cat): not yet measured on a GPU.
+        self.branch_norm_cat = False
 
     def forward(self, canvas: torch.Tensor, cell_weight: torch.Tensor | None = None) -> torch.Tensor:
         """``[B, out_channels, H, W]`` the view's features of ``canvas [B, in, H, W]``; with
@@ -98,18 +105,46 @@ class ViewNet(nn.Module):
             b, c, h, w = canvas.shape
             # [B, C, S * h, W] -> [B * S, C, h, W]: rows of section k are k * h .. (k + 1) * h.
             canvas = canvas.reshape(b, c, s, h // s, w).transpose(1, 2).reshape(b * s, c, h // s, w)
-        outputs = []
+        stage_outputs = []
         x = canvas
-        for i, (stage, up) in enumerate(zip(self.stages, self.upsamples)):
+        for i, stage in enumerate(self.stages):
             x = stage(canvas if i == 1 and self.second_stage_from_input else x)
-            outputs.append(up(x))
-        if cell_weight is None:
-            out = self.fuse(torch.cat(outputs, dim=1))
-        elif isinstance(self.fuse, nn.Identity):
-            out = cell_linear(outputs, cell_weight.split(self.branch_channels, dim=1))
+            stage_outputs.append(x)
+        if cell_weight is not None and isinstance(self.fuse, nn.Identity) and self._may_normalise_branches_together():
+            out = self._branches_through(stage_outputs, cell_weight)
         else:
-            out = cell_linear([self.fuse(torch.cat(outputs, dim=1))], [cell_weight])
+            outputs = [up(x) for up, x in zip(self.upsamples, stage_outputs)]
+            if cell_weight is None:
+                out = self.fuse(torch.cat(outputs, dim=1))
+            elif isinstance(self.fuse, nn.Identity):
+                out = cell_linear(outputs, cell_weight.split(self.branch_channels, dim=1))
+            else:
+                out = cell_linear([self.fuse(torch.cat(outputs, dim=1))], [cell_weight])
         if s > 1:
             bs, c, h, w = out.shape
             out = out.reshape(bs // s, s, c, h, w).transpose(1, 2).reshape(bs // s, c, s * h, w)
         return out
+
+    def _may_normalise_branches_together(self) -> bool:
+        """:attr:`branch_norm_cat` is on and every branch is a layer + batch norm + ReLU."""
+        return self.branch_norm_cat and all(isinstance(up, LayerBNReLU) for up in self.upsamples)
+
+    def _branches_through(self, stage_outputs: list[torch.Tensor], cell_weight: torch.Tensor) -> torch.Tensor:
+        """The upsampled branches of ``stage_outputs`` through ``cell_weight`` (the view's
+        columns of the fusion's first layer): as one normalised product where the branches'
+        batch norms fuse (:func:`~pillar_od.model.layers.normalised_cell_linear`), else
+        branch by branch as :func:`~pillar_od.model.layers.cell_linear`."""
+        ups = [cast(LayerBNReLU, up) for up in self.upsamples]
+        parts = [up[0](x) for up, x in zip(ups, stage_outputs)]
+        norms = [cast(nn.BatchNorm2d, up[1]) for up in ups]
+        if fuses_branch_norms(norms, parts, [up.fused_batch_norm for up in ups]):
+            return normalised_cell_linear(norms, parts, cell_weight)
+        outputs = [batch_norm_relu_2d(norm, part, up.fused_batch_norm) for norm, part, up in zip(norms, parts, ups)]
+        return cell_linear(outputs, cell_weight.split(self.branch_channels, dim=1))
+
+
+def set_branch_norm_cat(module: nn.Module, on: bool) -> None:
+    """Sets :attr:`ViewNet.branch_norm_cat` on every view CNN under ``module``."""
+    for m in module.modules():
+        if isinstance(m, ViewNet):
+            m.branch_norm_cat = on

@@ -11,8 +11,10 @@ import pillar_ext
 from pillar_od.config import CONFIG_DIR
 from pillar_od.data.frame import collate
 from pillar_od.model import PillarOD, layers
+from pillar_od.model import view_net as view_net_module
 from pillar_od.model.detector import union_of_intervals
 from pillar_od.model.pointnet import gather_from_canvas
+from pillar_od.model.view_net import set_branch_norm_cat
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.anchor import ANCHOR_HEADINGS
 
@@ -475,3 +477,43 @@ def test_the_fused_batch_norms_train_the_whole_detector_as_the_unfused_ones():
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-3 * scale + 1e-7, msg=name)
     for (name, a), (_, b) in zip(fused.named_buffers(), plain.named_buffers()):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_branch_norm_cat_trains_the_whole_detector_as_the_branch_by_branch_path():
+    """train.branch_norm_cat: the view CNNs' upsampled branches normalised by one op into
+    their concatenation and multiplied by the fusion's first layer in one product, forced
+    on the CPU (fused batch norms, the fusion before the gather, as CUDA training runs them),
+    against the same model branch by branch: one training step's loss, every gradient and
+    every running statistic agree, and the one-product path was really taken."""
+    cfg = tiny_config()
+    torch.manual_seed(6)
+    together = PillarOD(cfg.model).to(memory_format=torch.channels_last).train()
+    apart = copy.deepcopy(together)
+    for model in (together, apart):
+        layers.set_fused_batch_norm(model, True)
+        model.fuse_before_gather = True
+    set_branch_norm_cat(together, True)
+    batch = batch_of_two(num_pedestrians=0)
+    task = build_task(cfg)
+    calls = []
+    original = layers.normalised_cell_linear
+
+    def counting(norms, parts, weight):
+        calls.append(len(parts))
+        return original(norms, parts, weight)
+
+    view_net_module.normalised_cell_linear = counting
+    try:
+        loss = task.loss(together(batch.points, batch.point_batch, batch.batch_size), batch).total
+    finally:
+        view_net_module.normalised_cell_linear = original
+    assert calls == [len(cfg.model.view_net.strides)] * len(together.views), calls
+    loss_apart = task.loss(apart(batch.points, batch.point_batch, batch.batch_size), batch).total
+    torch.testing.assert_close(loss, loss_apart, rtol=1e-5, atol=1e-6)
+    loss.backward()
+    loss_apart.backward()
+    for (name, a), (_, b) in zip(together.named_parameters(), apart.named_parameters()):
+        scale = b.grad.abs().max().item() if b.grad is not None else 0.0
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-4 * scale + 1e-7, msg=name)
+    for (name, a), (_, b) in zip(together.named_buffers(), apart.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)

@@ -23,7 +23,7 @@ from pillar_od.model.layers import (
     upsample,
     uses_patch_product,
 )
-from pillar_od.model.view_net import ViewNet
+from pillar_od.model.view_net import ViewNet, set_branch_norm_cat
 
 from .conftest import tiny_config
 
@@ -608,3 +608,93 @@ def test_point_mlp_pads_an_unaligned_width_on_cuda_to_the_same_product():
     torch.testing.assert_close(mlp[0].weight.grad, weight.grad, rtol=1e-5, atol=1e-4)
     with torch.autocast("cuda", torch.bfloat16):
         assert mlp._first_product(x).dtype == torch.bfloat16
+
+
+def _branch_view_nets(device="cpu", dtype=torch.float64):
+    """A view CNN twice with the same state, the first with branch_norm_cat on; every batch
+    norm forced fused (as CUDA training runs it); and a cell weight [K, 3 x 8]."""
+    torch.manual_seed(11)
+    net = ViewNet(6, ViewNetConfig(channels=8, upsample_channels=8, strides=(1, 2, 2))).to(
+        device, dtype, memory_format=torch.channels_last
+    )
+    for module in net.modules():
+        if isinstance(module, nn.BatchNorm2d):
+            nn.init.uniform_(module.weight, 0.5, 1.5)
+            nn.init.uniform_(module.bias, -0.3, 0.3)
+    apart = copy.deepcopy(net)
+    set_fused_batch_norm(net, True)
+    set_fused_batch_norm(apart, True)
+    set_branch_norm_cat(net, True)
+    weight = torch.randn(5, 24, device=device, dtype=dtype)
+    return net, apart, weight
+
+
+def test_branch_norm_cat_equals_the_branch_by_branch_view_net():
+    """ViewNet with cell_weight: branches normalised by one op and multiplied in one product,
+    against each branch's product summed: the same output, gradients (input, parameters,
+    cell weight) and running statistics; and in evaluation (no fused batch norm), the
+    branch-by-branch path itself."""
+    together, apart, weight = _branch_view_nets()
+    calls = []
+    original = layers.pillar_ext.batch_norm_relu_cat
+    x = (torch.randn(2, 6, 16, 16, dtype=torch.float64) * 2).contiguous(memory_format=torch.channels_last)
+    results = []
+    for net in (together, apart):
+        xi, wi = x.clone().requires_grad_(), weight.clone().requires_grad_()
+        try:
+            layers.pillar_ext.batch_norm_relu_cat = lambda *a, **k: calls.append(1) or original(*a, **k)
+            out = net(xi, wi)
+        finally:
+            layers.pillar_ext.batch_norm_relu_cat = original
+        out.backward(torch.randn(out.shape, generator=torch.Generator().manual_seed(2), dtype=out.dtype))
+        results.append((out, xi.grad, wi.grad))
+    assert calls == [1], "the branch-by-branch net took the concatenating op, or the other did not"
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    for (name, a), (_, b) in zip(together.named_parameters(), apart.named_parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-10, atol=1e-10, msg=name)
+    for (name, a), (_, b) in zip(together.named_buffers(), apart.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+    together.eval(), apart.eval()
+    with torch.no_grad():
+        assert torch.equal(together(x, weight), apart(x, weight))
+
+
+def test_fuses_branch_norms_only_where_each_branch_would_fuse():
+    norms = [nn.BatchNorm2d(4), nn.BatchNorm2d(4)]
+    cl = torch.zeros(2, 4, 3, 3).contiguous(memory_format=torch.channels_last)
+    assert layers.fuses_branch_norms(norms, [cl, cl], [True, True])
+    assert not layers.fuses_branch_norms(norms, [cl, cl], [True, False]), "one branch not fused"
+    assert not layers.fuses_branch_norms(norms, [cl, cl.contiguous()], [True, True]), "a contiguous canvas"
+    assert not layers.fuses_branch_norms(norms, [cl, cl[:, :, :2]], [True, True]), "another cell grid"
+    assert not layers.fuses_branch_norms(norms, [cl, cl.double()], [True, True]), "another dtype"
+    assert not layers.fuses_branch_norms([norms[0], nn.BatchNorm2d(4, eps=1e-3)], [cl, cl], [True, True])
+    assert not layers.fuses_branch_norms([norms[0], nn.SyncBatchNorm(4)], [cl, cl], [True, True])
+    norms[1].eval()
+    assert not layers.fuses_branch_norms(norms, [cl, cl], [True, True]), "running statistics"
+
+
+@pytest.mark.cuda
+def test_branch_norm_cat_on_cuda_eager_and_compiled():
+    """On CUDA (the op's CUDA kernels, fused by default), float32: the one-product path,
+    eager and compiled, against the branch-by-branch view net."""
+    together, apart, weight = _branch_view_nets("cuda", torch.float32)
+    set_fused_batch_norm(together, None)
+    set_fused_batch_norm(apart, None)
+    compiled = copy.deepcopy(together)
+    compiled.compile(dynamic=False)
+    x = (torch.randn(4, 6, 64, 64, device="cuda") * 2).contiguous(memory_format=torch.channels_last)
+    g = torch.randn(4, 5, 64, 64, device="cuda")
+    results = []
+    for net in (together, compiled, apart):
+        xi, wi = x.clone().requires_grad_(), weight.clone().requires_grad_()
+        out = net(xi, wi)
+        out.backward(g)
+        results.append((out, xi.grad, wi.grad, net))
+    *variants, (want_out, want_x, want_w, want_net) = results
+    for out, gx, gw, net in variants:
+        torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(gx, want_x, rtol=1e-3, atol=1e-3 * want_x.abs().max().item())
+        torch.testing.assert_close(gw, want_w, rtol=1e-3, atol=1e-3 * want_w.abs().max().item())
+        for (name, a), (_, b) in zip(net.named_buffers(), want_net.named_buffers()):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4, msg=lambda m, n=name: f"{n}: {m}")
