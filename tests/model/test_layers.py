@@ -428,6 +428,15 @@ def test_fused_point_mlp_on_cuda_under_bf16_autocast_trains_as_the_unfused_one()
         torch.testing.assert_close(a.float(), b.float(), rtol=1e-3, atol=1e-3, msg=name)
 
 
+def _spread_batch_norms(module: nn.Module) -> None:
+    """Batch norms away from the identity (weight in [0.5, 1.5], bias in [-0.3, 0.3]), so
+    that a wrong scale or shift in a fused path shows."""
+    for m in module.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            nn.init.uniform_(m.weight, 0.5, 1.5)
+            nn.init.uniform_(m.bias, -0.3, 0.3)
+
+
 def _twin_canvas_nets(device="cpu", dtype=torch.float64):
     """A view CNN and a backbone, twice with the same state: the first pair with every batch
     norm + ReLU fused (pillar_ext.batch_norm_relu on the channels-last rows), the second not."""
@@ -443,10 +452,7 @@ def _twin_canvas_nets(device="cpu", dtype=torch.float64):
             ),
         ]
     ).to(device, dtype, memory_format=torch.channels_last)
-    for module in nets.modules():
-        if isinstance(module, nn.BatchNorm2d):
-            nn.init.uniform_(module.weight, 0.5, 1.5)
-            nn.init.uniform_(module.bias, -0.3, 0.3)
+    _spread_batch_norms(nets)
     plain = copy.deepcopy(nets)
     set_fused_batch_norm(nets, True)
     set_fused_batch_norm(plain, False)
@@ -617,10 +623,7 @@ def _branch_view_nets(device="cpu", dtype=torch.float64):
     net = ViewNet(6, ViewNetConfig(channels=8, upsample_channels=8, strides=(1, 2, 2))).to(
         device, dtype, memory_format=torch.channels_last
     )
-    for module in net.modules():
-        if isinstance(module, nn.BatchNorm2d):
-            nn.init.uniform_(module.weight, 0.5, 1.5)
-            nn.init.uniform_(module.bias, -0.3, 0.3)
+    _spread_batch_norms(net)
     apart = copy.deepcopy(net)
     set_fused_batch_norm(net, True)
     set_fused_batch_norm(apart, True)
