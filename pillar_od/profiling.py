@@ -13,7 +13,12 @@ and ``torch.compile`` never see it.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
+import gzip
+import json
+import os
+import shutil
 import statistics
 import time
 from collections import defaultdict
@@ -54,16 +59,26 @@ def median_ms(fn: Callable[[int], object], device: torch.device, sets: int, warm
 
 
 def profile_to_file(
-    fn: Callable[[int], object], runs: int, device: torch.device, path: str, label: str, rows: int = 25
+    fn: Callable[[int], object],
+    runs: int,
+    device: torch.device,
+    path: str,
+    label: str,
+    rows: int = 25,
+    trace: str | None = None,
 ):
     """Runs ``fn(0) .. fn(runs - 1)`` under ``torch.profiler`` and appends to ``path`` the
     operators and kernels by device time (by host time on the CPU), then by host time,
     under a ``## label`` heading; returns the profiler's ``key_averages()`` (counts and
-    times summed over the runs)."""
+    times summed over the runs).
+
+    ``trace``: also record input shapes, write the Chrome trace there (gzipped when the
+    name ends in ``.gz``) and append :func:`kernel_attribution`'s table: which operator, or
+    which CUDA graph replay, launched the device time."""
     from torch.profiler import ProfilerActivity, profile
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    with profile(activities=activities) as prof:
+    with profile(activities=activities, record_shapes=trace is not None) as prof:
         for k in range(runs):
             fn(k)
         sync(device)
@@ -75,7 +90,82 @@ def profile_to_file(
         # ends (``triton_poi_fused__native_batch_norm_..._relu_12``).
         handle.write(averages.table(sort_by=sort, row_limit=rows, max_name_column_width=140) + "\n")
         handle.write(averages.table(sort_by="self_cpu_time_total", row_limit=rows) + "\n\n")
+    if trace is not None:
+        raw = trace[: -len(".gz")] if trace.endswith(".gz") else trace
+        prof.export_chrome_trace(raw)
+        with open(raw) as handle:
+            events = json.load(handle)["traceEvents"]
+        if raw != trace:
+            with open(raw, "rb") as src, gzip.open(trace, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+            os.remove(raw)
+        with open(path, "a") as handle:
+            handle.write(f"### {label}: device time by kernel and launching operator, per run\n\n")
+            handle.write(format_attribution(kernel_attribution(events, runs), rows) + "\n\n")
     return averages
+
+
+DEVICE_EVENT_CATEGORIES = ("kernel", "gpu_memcpy", "gpu_memset")
+
+
+def kernel_attribution(events: list[dict], runs: int = 1) -> list[tuple[float, float, str, str, str]]:
+    """Device time of a Chrome trace (``torch.profiler``'s ``traceEvents``, recorded with
+    ``record_shapes``) by (kernel, launching operators, their input shapes), per run:
+    ``(ms, launches, kernel, launcher, shapes)`` rows, largest first.
+
+    Each kernel or copy is tied by its correlation id to the runtime call that launched it,
+    and that call to the operators that enclose it on its thread: ``launcher`` names the
+    runtime call (``cudaGraphLaunch`` for kernels replayed in a CUDA graph, whose
+    operators ran when the graph was recorded), then the innermost three operators, outer
+    first; ``shapes`` are the innermost ``aten::`` operator's input dimensions. A kernel
+    whose launch is not in the trace has launcher ``?``."""
+    launches = {}
+    ops: dict[object, list[dict]] = defaultdict(list)
+    for event in events:
+        category = event.get("cat")
+        if category == "cuda_runtime" and "correlation" in event.get("args", {}):
+            launches[event["args"]["correlation"]] = event
+        elif category == "cpu_op" and event.get("ph") == "X":
+            ops[event["tid"]].append(event)
+    starts = {}
+    for tid, thread_ops in ops.items():
+        thread_ops.sort(key=lambda e: e["ts"])
+        starts[tid] = [e["ts"] for e in thread_ops]
+    totals: dict[tuple[str, str, str], list[float]] = defaultdict(lambda: [0.0, 0.0])
+    for event in events:
+        if event.get("cat") not in DEVICE_EVENT_CATEGORIES:
+            continue
+        launch = launches.get(event.get("args", {}).get("correlation"))
+        launcher, shapes = "?", ""
+        if launch is not None:
+            enclosing = _enclosing_ops(ops.get(launch["tid"], []), starts.get(launch["tid"], []), launch["ts"])
+            names = [e["name"] for e in enclosing if not e["name"].startswith("##")]
+            launcher = " > ".join([launch["name"], *names[-3:]])
+            for op in reversed(enclosing):
+                if op["name"].startswith("aten::"):
+                    shapes = str(op.get("args", {}).get("Input Dims", ""))
+                    break
+        row = totals[(event["name"], launcher, shapes)]
+        row[0] += event.get("dur", 0.0) / 1e3 / runs
+        row[1] += 1 / runs
+    return sorted(((ms, n, *key) for key, (ms, n) in totals.items()), key=lambda r: -r[0])
+
+
+def _enclosing_ops(thread_ops: list[dict], starts: list[float], ts: float, lookback: int = 5000) -> list[dict]:
+    """The operators of one thread (sorted by start) whose span holds ``ts``, outer first.
+    Enclosing operators start before ``ts``; only the ``lookback`` latest starts are
+    searched (an operator longer than that many later ones is missed)."""
+    end = bisect.bisect_right(starts, ts)
+    found = [op for op in thread_ops[max(0, end - lookback) : end] if op["ts"] + op.get("dur", 0.0) >= ts]
+    return found  # sorted by start: the outermost first
+
+
+def format_attribution(rows: list[tuple[float, float, str, str, str]], limit: int = 25) -> str:
+    """:func:`kernel_attribution`'s rows as a plain table (at most ``limit`` rows)."""
+    lines = [f"{'ms':>8} {'launches':>8}  kernel | launcher | shapes"]
+    for ms, n, kernel, launcher, shapes in rows[:limit]:
+        lines.append(f"{ms:8.3f} {n:8.1f}  {kernel[:90]} | {launcher[:120]} | {shapes[:160]}")
+    return "\n".join(lines)
 
 
 def copy_bandwidth_gbps(device: torch.device) -> float | None:

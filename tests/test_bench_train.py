@@ -3,6 +3,7 @@ the plain row, a --variant row, the profile with its synchronisation counts, and
 
 from __future__ import annotations
 
+import gzip
 import json
 
 from .tools import FAST_RUN, load_tool
@@ -34,3 +35,15 @@ def test_bench_train_profiles_only_the_variants_named(tmp_path, capsys):
     rows = json.loads(out.read_text())
     assert ["profile" in r for r in rows] == [False, True]
     assert "## synthetic_tiny (1 runs)" not in profile.read_text()
+
+
+def test_bench_train_writes_the_trace_and_the_attribution(tmp_path, capsys):
+    profile, traces = tmp_path / "profile.txt", tmp_path / "traces"
+    args = ["--device", "cpu", "--preset", "synthetic_tiny", "--frames", "2", "--iters", "1", "--warmup", "0"]
+    args += ["--profile", str(profile), "--profile-steps", "1", "--profile-trace", str(traces)]
+    assert bench.main(args + [a for s in FAST_RUN for a in ("--set", s)]) == 0
+    trace = traces / "synthetic_tiny.json.gz"
+    with gzip.open(trace) as handle:
+        events = json.load(handle)["traceEvents"]
+    assert any(e.get("cat") == "cpu_op" and "Input Dims" in e.get("args", {}) for e in events), "no shapes recorded"
+    assert "### synthetic_tiny: device time by kernel and launching operator" in profile.read_text()

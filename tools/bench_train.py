@@ -132,7 +132,11 @@ def profile_steps(preset: str, args, device: torch.device, variant: tuple[str, l
     _, _, _, step = training_step(preset, args, device, variant)
     for k in range(max(args.warmup, 1)):
         step(k)
-    averages = profile_to_file(step, args.profile_steps, device, args.profile, label, args.profile_rows)
+    trace = None
+    if args.profile_trace:
+        Path(args.profile_trace).mkdir(parents=True, exist_ok=True)
+        trace = str(Path(args.profile_trace) / (label.replace(" ", "_") + ".json.gz"))
+    averages = profile_to_file(step, args.profile_steps, device, args.profile, label, args.profile_rows, trace)
     counts = {e.key: e.count / args.profile_steps for e in averages if e.key in SYNC_EVENTS}
     with open(args.profile, "a") as handle:
         handle.write(f"{label}: host synchronisations per step {json.dumps(counts)}\n\n")
@@ -163,6 +167,12 @@ def main(argv=None) -> int:
     parser.add_argument("--profile-steps", type=int, default=5)
     parser.add_argument("--profile-rows", type=int, default=25)
     parser.add_argument(
+        "--profile-trace",
+        metavar="DIR",
+        help="with --profile: also record input shapes, write each profile's Chrome trace here "
+        "(LABEL.json.gz) and add to --profile which operator or CUDA graph launched each kernel",
+    )
+    parser.add_argument(
         "--profile-variants",
         nargs="+",
         metavar="NAME",
@@ -181,6 +191,8 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args(argv)
+    if args.profile_trace and not args.profile:
+        parser.error("--profile-trace adds to the --profile file: give --profile too")
     if min(args.frames, args.iters, args.profile_steps, args.loader_batches) < 1 or args.warmup < 0:
         parser.error("--frames, --iters, --profile-steps and --loader-batches must be positive, --warmup >= 0")
     variants: list[tuple[str, list[str]]] = [("", [])]

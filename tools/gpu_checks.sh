@@ -145,8 +145,10 @@ if want bench_train; then
   # shellcheck disable=SC2086
   # BENCH_TRAIN_VARIANTS: further rows for the checkout only (options the baseline may lack),
   # e.g. "--variant compiled train.compile=true --variant b4 train.batch_size=4".
+  # PROFILE_TRACE=1: the profiles' traces too, and which operator launched each kernel.
   timeout "${BENCH_TIMEOUT:-150}" python3 tools/bench_train.py --device cuda $args ${BENCH_TRAIN_VARIANTS:-} \
-    --profile "$OUT/train_profile.txt" --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
+    --profile "$OUT/train_profile.txt" ${PROFILE_TRACE:+--profile-trace "$OUT/traces"} \
+    --json "$OUT/bench_train.json" 2>&1 | tee "$OUT/bench_train.txt"
   note_rc "${PIPESTATUS[0]}"
 fi
 if want train; then
