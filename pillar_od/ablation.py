@@ -138,6 +138,8 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
     # Where the targets are assigned, not what they are: the same either way.
     ("train", "targets_in_loader"): True,
     ("train", "crop_in_loader"): True,
+    # How the view CNNs' branch batch norms are computed, not what: off is the old path.
+    ("train", "branch_norm_cat"): False,
 }
 
 
