@@ -173,9 +173,12 @@ std::tuple<at::Tensor, at::Tensor> scatter_max_winners_cpu(const at::Tensor& src
   return {out, winners};
 }
 
-at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax,
-                                    const at::Tensor& index) {
-  check_scatter_max_backward_args(grad_out, argmax, index);
+// grad_src [rows, C] of a max-scatter: each row gets its segment's grad_out in the channels
+// where `won(i, s, c)` says row i won segment s, zero elsewhere; a skipped row (segment < 0
+// or >= segments) gets zeros and its segment is not read. The two backward ops differ only
+// in how they record the winners.
+template <typename Won>
+at::Tensor routed_gradient(const at::Tensor& grad_out, const at::Tensor& index, const Won& won) {
   const int64_t rows = index.size(0);
   const int64_t segments = grad_out.size(0);
   const int64_t channels = grad_out.size(1);
@@ -183,26 +186,23 @@ at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor
   if (rows == 0 || channels == 0) return grad_src;
 
   const at::Tensor go = grad_out.contiguous();
-  const at::Tensor am = argmax.contiguous();
   const at::Tensor idx = index.contiguous();
-  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_backward_cpu_index", [&] {
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_gradient_cpu_index", [&] {
     const index_t* idx_p = idx.data_ptr<index_t>();
     AT_DISPATCH_FLOATING_TYPES_AND2(
-        at::kHalf, at::kBFloat16, go.scalar_type(), "scatter_max_backward_cpu", [&] {
+        at::kHalf, at::kBFloat16, go.scalar_type(), "scatter_max_gradient_cpu", [&] {
           const scalar_t* go_p = go.data_ptr<scalar_t>();
-          const int64_t* am_p = am.data_ptr<int64_t>();
           scalar_t* gs_p = grad_src.data_ptr<scalar_t>();
           at::parallel_for(0, rows, grain_rows(channels), [&](int64_t i0, int64_t i1) {
             for (int64_t i = i0; i < i1; ++i) {
               const int64_t s = idx_p[i];
               scalar_t* dst = gs_p + i * channels;
-              if (s < 0 || s >= segments) {  // a skipped row gets no gradient
+              if (s < 0 || s >= segments) {
                 for (int64_t c = 0; c < channels; ++c) dst[c] = scalar_t(0);
                 continue;
               }
-              const int64_t* won = am_p + s * channels;
               const scalar_t* g = go_p + s * channels;
-              for (int64_t c = 0; c < channels; ++c) dst[c] = won[c] == i ? g[c] : scalar_t(0);
+              for (int64_t c = 0; c < channels; ++c) dst[c] = won(i, s, c) ? g[c] : scalar_t(0);
             }
           });
         });
@@ -210,43 +210,26 @@ at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor
   return grad_src;
 }
 
+at::Tensor scatter_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax,
+                                    const at::Tensor& index) {
+  check_scatter_max_backward_args(grad_out, argmax, index);
+  const at::Tensor am = argmax.contiguous();
+  const int64_t* am_p = am.data_ptr<int64_t>();
+  const int64_t channels = grad_out.size(1);
+  return routed_gradient(grad_out, index, [am_p, channels](int64_t i, int64_t s, int64_t c) {
+    return am_p[s * channels + c] == i;  // the segment's winning row, per channel
+  });
+}
+
 at::Tensor scatter_max_winners_backward_cpu(const at::Tensor& grad_out, const at::Tensor& winners,
                                             const at::Tensor& index) {
   check_scatter_max_winners_backward_args(grad_out, winners, index);
-  const int64_t rows = index.size(0);
-  const int64_t segments = grad_out.size(0);
-  const int64_t channels = grad_out.size(1);
-  at::Tensor grad_src = at::empty({rows, channels}, grad_out.options());
-  if (rows == 0 || channels == 0) return grad_src;
-
-  const at::Tensor go = grad_out.contiguous();
   const at::Tensor won = winners.contiguous();
-  const at::Tensor idx = index.contiguous();
-  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_max_winners_backward_cpu_index", [&] {
-    const index_t* idx_p = idx.data_ptr<index_t>();
-    AT_DISPATCH_FLOATING_TYPES_AND2(
-        at::kHalf, at::kBFloat16, go.scalar_type(), "scatter_max_winners_backward_cpu", [&] {
-          const scalar_t* go_p = go.data_ptr<scalar_t>();
-          const bool* won_p = won.data_ptr<bool>();
-          scalar_t* gs_p = grad_src.data_ptr<scalar_t>();
-          at::parallel_for(0, rows, grain_rows(channels), [&](int64_t i0, int64_t i1) {
-            for (int64_t i = i0; i < i1; ++i) {
-              const int64_t s = idx_p[i];
-              scalar_t* dst = gs_p + i * channels;
-              // A skipped row gets no gradient (its winners are all False anyway, but the
-              // segment is not read: s may be out of range).
-              if (s < 0 || s >= segments) {
-                for (int64_t c = 0; c < channels; ++c) dst[c] = scalar_t(0);
-                continue;
-              }
-              const bool* w = won_p + i * channels;
-              const scalar_t* g = go_p + s * channels;
-              for (int64_t c = 0; c < channels; ++c) dst[c] = w[c] ? g[c] : scalar_t(0);
-            }
-          });
-        });
+  const bool* won_p = won.data_ptr<bool>();
+  const int64_t channels = grad_out.size(1);
+  return routed_gradient(grad_out, index, [won_p, channels](int64_t i, int64_t, int64_t c) {
+    return won_p[i * channels + c];  // whether row i won its segment, per channel
   });
-  return grad_src;
 }
 
 }  // namespace
