@@ -203,19 +203,20 @@ def _advance_running_statistics(
         norm.running_var.lerp_(variance.to(norm.running_var.dtype), factor)
 
 
-def fuses_branch_norms(norms: Sequence[nn.Module], parts: Sequence[torch.Tensor], fused: Sequence[bool | None]) -> bool:
+def fuses_branch_norms(
+    norms: Sequence[nn.modules.batchnorm._BatchNorm], parts: Sequence[torch.Tensor], fused: Sequence[bool | None]
+) -> bool:
     """Whether :func:`normalised_cell_linear` can take the canvases ``parts`` with their
     batch norms ``norms``: each pair as :func:`batch_norm_relu_2d` would fuse it (a
     channels-last canvas, :func:`fuses_batch_norm` with that layer's ``fused`` flag), all
     of one shape but channels, dtype and ``eps`` (the op normalises them in one call)."""
     first = parts[0]
     return all(
-        isinstance(norm, (nn.BatchNorm1d, nn.BatchNorm2d))
-        and part.dim() == 4
+        part.dim() == 4
         and part.is_contiguous(memory_format=torch.channels_last)
         and (part.shape[0], part.shape[2], part.shape[3]) == (first.shape[0], first.shape[2], first.shape[3])
         and part.dtype == first.dtype
-        and norm.eps == cast(nn.BatchNorm2d, norms[0]).eps
+        and norm.eps == norms[0].eps
         and fuses_batch_norm(norm, part, flag)
         for norm, part, flag in zip(norms, parts, fused)
     )
