@@ -54,23 +54,48 @@ inline void check_batch_norm_relu_args(const at::Tensor& input, const at::Tensor
   TORCH_CHECK(std::isfinite(eps) && eps >= 0, op, ": eps must be a finite float >= 0, got ", eps);
 }
 
+// A tensor of the shape, dtype and device of input (grad_out, residual, out).
+inline void check_like_input(const at::Tensor& t, const char* name, const at::Tensor& input,
+                             const char* op) {
+  TORCH_CHECK(t.sizes() == input.sizes(), op, ": ", name, " must have the shape of input ",
+              input.sizes(), ", got ", t.sizes());
+  TORCH_CHECK(t.scalar_type() == input.scalar_type(), op, ": ", name,
+              " must have the dtype of input (", input.scalar_type(), "), got ", t.scalar_type());
+  TORCH_CHECK(t.device() == input.device(), op, ": ", name, " must be on the device of input (",
+              input.device(), "), got ", t.device());
+}
+
 inline void check_batch_norm_relu_backward_args(const at::Tensor& grad_out, const at::Tensor& input,
                                                 const at::Tensor& weight, const at::Tensor& bias,
-                                                const at::Tensor& mean, const at::Tensor& invstd) {
-  constexpr const char* op = "batch_norm_relu_backward";
+                                                const at::Tensor& mean, const at::Tensor& invstd,
+                                                const char* op = "batch_norm_relu_backward") {
   check_batch_norm_input(input, op);
-  TORCH_CHECK(grad_out.sizes() == input.sizes(), op, ": grad_out must have the shape of input ",
-              input.sizes(), ", got ", grad_out.sizes());
-  TORCH_CHECK(grad_out.scalar_type() == input.scalar_type(), op,
-              ": grad_out must have the dtype of input (", input.scalar_type(), "), got ",
-              grad_out.scalar_type());
-  TORCH_CHECK(grad_out.device() == input.device(), op,
-              ": grad_out must be on the device of input (", input.device(), "), got ",
-              grad_out.device());
+  check_like_input(grad_out, "grad_out", input, op);
   check_channel_vector(weight, "weight", input, op);
   check_channel_vector(bias, "bias", input, op);
   check_channel_vector(mean, "mean", input, op);
   check_channel_vector(invstd, "invstd", input, op);
+}
+
+inline void check_batch_norm_add_relu_args(const at::Tensor& input, const at::Tensor& residual,
+                                           const at::Tensor& weight, const at::Tensor& bias,
+                                           double eps) {
+  constexpr const char* op = "batch_norm_add_relu";
+  check_batch_norm_input(input, op);
+  check_like_input(residual, "residual", input, op);
+  check_channel_vector(weight, "weight", input, op);
+  check_channel_vector(bias, "bias", input, op);
+  TORCH_CHECK(std::isfinite(eps) && eps >= 0, op, ": eps must be a finite float >= 0, got ", eps);
+}
+
+inline void check_batch_norm_add_relu_backward_args(const at::Tensor& grad_out,
+                                                    const at::Tensor& out, const at::Tensor& input,
+                                                    const at::Tensor& weight,
+                                                    const at::Tensor& bias, const at::Tensor& mean,
+                                                    const at::Tensor& invstd) {
+  constexpr const char* op = "batch_norm_add_relu_backward";
+  check_batch_norm_relu_backward_args(grad_out, input, weight, bias, mean, invstd, op);
+  check_like_input(out, "out", input, op);
 }
 
 // The inputs of batch_norm_relu_cat: at least one, each a valid batch_norm_relu input with

@@ -106,4 +106,17 @@ TORCH_LIBRARY(pillar_ext, m) {
   m.def(
       "batch_norm_relu_cat_backward(Tensor grad_out, Tensor[] inputs, Tensor weight, Tensor bias, "
       "Tensor mean, Tensor invstd) -> (Tensor[], Tensor, Tensor)");
+
+  // relu(batch_norm(input) + residual): batch_norm_relu with a summand [N, C] (input's
+  // dtype) added to the pre-activation before the ReLU (a residual block's second norm and
+  // its shortcut), rounded once. (out, mean, invstd) as batch_norm_relu.
+  m.def(
+      "batch_norm_add_relu(Tensor input, Tensor residual, Tensor weight, Tensor bias, float eps) "
+      "-> (Tensor, Tensor, Tensor)");
+  // (grad_input [N, C], grad_residual [N, C], grad_weight [C], grad_bias [C]); the ReLU mask
+  // is out > 0 (out: the forward's output, as torch's ReLU backward reads its result), and
+  // grad_residual is grad_out under that mask.
+  m.def(
+      "batch_norm_add_relu_backward(Tensor grad_out, Tensor out, Tensor input, Tensor weight, "
+      "Tensor bias, Tensor mean, Tensor invstd) -> (Tensor, Tensor, Tensor, Tensor)");
 }

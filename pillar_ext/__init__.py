@@ -18,7 +18,9 @@ Seven ops, each a C++ (CPU) kernel, a CUDA kernel, a pure-torch reference, a fak
 - :func:`batch_norm_relu`: training-mode BatchNorm over the rows of ``[N, C]`` then ReLU,
   fused, returning the batch mean and invstd (the per-point MLPs);
   :func:`batch_norm_relu_cat` the same over several inputs' concatenated columns, written
-  straight into the concatenation (the view CNNs' upsampled branches).
+  straight into the concatenation (the view CNNs' upsampled branches);
+  :func:`batch_norm_add_relu` with a residual added before the ReLU (a basic block's second
+  norm and shortcut).
 
 Boxes are ``(x, y, z, l, w, h, heading)``: geometric centre, length along the heading, heading
 in radians counter-clockwise about +z from +x. When the compiled library is missing, the
@@ -26,7 +28,7 @@ references run instead (see :func:`has_compiled_ops`).
 """
 
 from . import _loader
-from .ops.batch_norm_relu import batch_norm_relu, batch_norm_relu_cat
+from .ops.batch_norm_relu import batch_norm_add_relu, batch_norm_relu, batch_norm_relu_cat
 from .ops.bilinear_gather import bilinear_gather
 from .ops.box_iou import box_iou_3d, box_iou_bev
 from .ops.nms_rotated import batched_nms_rotated, nms_rotated
@@ -49,6 +51,7 @@ def compiled_ops_status() -> str:
 
 
 __all__ = [
+    "batch_norm_add_relu",
     "batch_norm_relu",
     "batch_norm_relu_cat",
     "batched_nms_rotated",

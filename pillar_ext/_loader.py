@@ -37,6 +37,8 @@ OP_NAMES = (
     "batch_norm_relu_backward",
     "batch_norm_relu_cat",
     "batch_norm_relu_cat_backward",
+    "batch_norm_add_relu",
+    "batch_norm_add_relu_backward",
 )
 
 

@@ -12,6 +12,10 @@
 // g = grad_out * (pre-activation > 0) with the pre-activation recomputed exactly as the
 // forward computed it (bn_pre: the same roundings, so the same mask), merged in chunk
 // order; then grad_input element-wise from per-channel coefficients.
+//
+// batch_norm_add_relu adds a residual to the pre-activation before the ReLU. Its backward
+// takes the mask from the forward's output (out > 0), and its first pass stores
+// g = grad_out * mask, which is grad_residual and which the second pass reads back.
 
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -48,10 +52,12 @@ int64_t chunk_rows(int64_t chunk, int64_t rows) {
 }
 
 // x [n, c] contiguous; out rows out_ld apart (c for batch_norm_relu, the concatenation's
-// width for a segment of batch_norm_relu_cat); weight, bias, mean, invstd [c].
+// width for a segment of batch_norm_relu_cat); weight, bias, mean, invstd [c]; res_p, when
+// not null, the [n, c] contiguous summand of batch_norm_add_relu.
 template <typename scalar_t, typename acc_t>
 void forward_impl(const scalar_t* x_p, int64_t n, int64_t c, const acc_t* w_p, const acc_t* b_p,
-                  double eps, scalar_t* out_p, int64_t out_ld, acc_t* mean_p, acc_t* invstd_p) {
+                  double eps, scalar_t* out_p, int64_t out_ld, acc_t* mean_p, acc_t* invstd_p,
+                  const scalar_t* res_p = nullptr) {
   const int64_t chunks = chunk_count(n);
 
   // 1. Welford per chunk and channel, in double.
@@ -96,16 +102,24 @@ void forward_impl(const scalar_t* x_p, int64_t n, int64_t c, const acc_t* w_p, c
     }
   });
 
-  // 2. Apply: relu((x - mean) * scale + bias).
+  // 2. Apply: relu((x - mean) * scale + bias [+ residual]).
   std::vector<acc_t> scale(c);
   for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
   at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1; ++i) {
       const scalar_t* row = x_p + i * c;
       scalar_t* dst = out_p + i * out_ld;
-      for (int64_t j = 0; j < c; ++j) {
-        const acc_t pre = bn_pre(static_cast<acc_t>(row[j]), mean_p[j], scale[j], b_p[j]);
-        dst[j] = static_cast<scalar_t>(bn_relu(pre));
+      if (res_p == nullptr) {
+        for (int64_t j = 0; j < c; ++j) {
+          const acc_t pre = bn_pre(static_cast<acc_t>(row[j]), mean_p[j], scale[j], b_p[j]);
+          dst[j] = static_cast<scalar_t>(bn_relu(pre));
+        }
+      } else {
+        const scalar_t* add = res_p + i * c;
+        for (int64_t j = 0; j < c; ++j) {
+          const acc_t pre = bn_pre(static_cast<acc_t>(row[j]), mean_p[j], scale[j], b_p[j]);
+          dst[j] = static_cast<scalar_t>(bn_relu(bn_add(pre, static_cast<acc_t>(add[j]))));
+        }
       }
     }
   });
@@ -154,6 +168,31 @@ inline void masked_gradient_row(const scalar_t* __restrict__ row, const scalar_t
   }
 }
 
+// The chunks' sums of g and g * (x - mean) ([chunks, c] each) merged in chunk order, into
+// grad_weight, grad_bias and the per-channel coefficients of
+// grad_input = scale * g - shift - slope * (x - mean), with
+// shift = scale * grad_bias / N and slope = scale * invstd * grad_weight / N.
+template <typename acc_t>
+void merge_backward_sums(const std::vector<double>& part_g, const std::vector<double>& part_gx,
+                         int64_t n, int64_t c, const acc_t* scale, const acc_t* invstd_p,
+                         acc_t* gw_p, acc_t* gb_p, acc_t* shift, acc_t* slope) {
+  const int64_t chunks = chunk_count(n);
+  const double rows = static_cast<double>(n);
+  for (int64_t j = 0; j < c; ++j) {
+    double sg = 0, sgx = 0;
+    for (int64_t k = 0; k < chunks; ++k) {
+      sg += part_g[k * c + j];
+      sgx += part_gx[k * c + j];
+    }
+    const double inv = static_cast<double>(invstd_p[j]);
+    const double gw = sgx * inv;  // sum of g * xhat
+    gb_p[j] = static_cast<acc_t>(sg);
+    gw_p[j] = static_cast<acc_t>(gw);
+    shift[j] = static_cast<acc_t>(static_cast<double>(scale[j]) * sg / rows);
+    slope[j] = static_cast<acc_t>(static_cast<double>(scale[j]) * inv * gw / rows);
+  }
+}
+
 // grad_out rows go_ld apart (as forward_impl's out); x and grad_input [n, c] contiguous.
 template <typename scalar_t, typename acc_t>
 void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int64_t n, int64_t c,
@@ -191,24 +230,9 @@ void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int
     }
   });
 
-  // Merge in chunk order; the per-channel coefficients of
-  // grad_input = scale * g - shift - slope * (x - mean), with
-  // shift = scale * grad_bias / N and slope = scale * invstd * grad_weight / N.
   std::vector<acc_t> shift(c), slope(c);
-  const double rows = static_cast<double>(n);
-  for (int64_t j = 0; j < c; ++j) {
-    double sg = 0, sgx = 0;
-    for (int64_t k = 0; k < chunks; ++k) {
-      sg += part_g[k * c + j];
-      sgx += part_gx[k * c + j];
-    }
-    const double inv = static_cast<double>(invstd_p[j]);
-    const double gw = sgx * inv;  // sum of g * xhat
-    gb_p[j] = static_cast<acc_t>(sg);
-    gw_p[j] = static_cast<acc_t>(gw);
-    shift[j] = static_cast<acc_t>(static_cast<double>(scale[j]) * sg / rows);
-    slope[j] = static_cast<acc_t>(static_cast<double>(scale[j]) * inv * gw / rows);
-  }
+  merge_backward_sums(part_g, part_gx, n, c, scale.data(), invstd_p, gw_p, gb_p, shift.data(),
+                      slope.data());
 
   // 2. grad_input, element-wise.
   at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
@@ -221,6 +245,76 @@ void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int
         const acc_t pre = bn_add(bn_mul(centred, scale[j]), b_p[j]);
         const acc_t grad = static_cast<acc_t>(grow[j]);
         const acc_t g = pre > acc_t(0) ? grad : acc_t(0);
+        dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
+      }
+    }
+  });
+}
+
+// One row of batch_norm_add_relu's backward: g = grad_out where out > 0 (else 0), stored
+// (it is grad_residual), and x - mean.
+template <typename scalar_t, typename acc_t>
+inline void output_masked_gradient_row(const scalar_t* __restrict__ row,
+                                       const scalar_t* __restrict__ grow,
+                                       const scalar_t* __restrict__ orow,
+                                       const acc_t* __restrict__ mean, int64_t c,
+                                       scalar_t* __restrict__ g_row, acc_t* __restrict__ g_out,
+                                       acc_t* __restrict__ centred_out) {
+  for (int64_t j = 0; j < c; ++j) {
+    const acc_t grad = static_cast<acc_t>(grow[j]);
+    const acc_t g = static_cast<acc_t>(orow[j]) > acc_t(0) ? grad : acc_t(0);
+    g_row[j] = static_cast<scalar_t>(g);  // exact: grad_out's own value, or 0
+    g_out[j] = g;
+    centred_out[j] = bn_sub(static_cast<acc_t>(row[j]), mean[j]);
+  }
+}
+
+// batch_norm_add_relu's backward. Pass 1 writes g = grad_out * (out > 0) into grad_residual
+// while it sums; pass 2 reads g back from there instead of grad_out and out. All [n, c]
+// contiguous.
+template <typename scalar_t, typename acc_t>
+void backward_add_impl(const scalar_t* go_p, const scalar_t* out_p, const scalar_t* x_p, int64_t n,
+                       int64_t c, const acc_t* w_p, const acc_t* mean_p, const acc_t* invstd_p,
+                       scalar_t* gi_p, scalar_t* gr_p, acc_t* gw_p, acc_t* gb_p) {
+  std::vector<acc_t> scale(c);
+  for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
+
+  const int64_t chunks = chunk_count(n);
+  std::vector<double> part_g(chunks * c), part_gx(chunks * c);
+  at::parallel_for(0, chunks, 1, [&](int64_t k0, int64_t k1) {
+    std::vector<acc_t> row_g(c), row_centred(c);
+    for (int64_t k = k0; k < k1; ++k) {
+      double* sg = part_g.data() + k * c;
+      double* sgx = part_gx.data() + k * c;
+      std::fill(sg, sg + c, 0.0);
+      std::fill(sgx, sgx + c, 0.0);
+      const int64_t r0 = k * kChunkRows;
+      const int64_t count = chunk_rows(k, n);
+      for (int64_t i = 0; i < count; ++i) {
+        const int64_t at = (r0 + i) * c;
+        output_masked_gradient_row(x_p + at, go_p + at, out_p + at, mean_p, c, gr_p + at,
+                                   row_g.data(), row_centred.data());
+        for (int64_t j = 0; j < c; ++j) {
+          const double g = static_cast<double>(row_g[j]);
+          sg[j] += g;
+          sgx[j] += g * static_cast<double>(row_centred[j]);
+        }
+      }
+    }
+  });
+
+  std::vector<acc_t> shift(c), slope(c);
+  merge_backward_sums(part_g, part_gx, n, c, scale.data(), invstd_p, gw_p, gb_p, shift.data(),
+                      slope.data());
+
+  at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      const scalar_t* row = x_p + i * c;
+      const scalar_t* grow = gr_p + i * c;
+      scalar_t* dst = gi_p + i * c;
+      for (int64_t j = 0; j < c; ++j) {
+        const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
+        const acc_t g = static_cast<acc_t>(grow[j]);
         dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
       }
     }
@@ -253,6 +347,66 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cpu(
                                        grad_weight.data_ptr<acc_t>(), grad_bias.data_ptr<acc_t>());
       });
   return {grad_input, grad_weight, grad_bias};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_cpu(const at::Tensor& input,
+                                                                       const at::Tensor& residual,
+                                                                       const at::Tensor& weight,
+                                                                       const at::Tensor& bias,
+                                                                       double eps) {
+  check_batch_norm_add_relu_args(input, residual, weight, bias, eps);
+  const int64_t n = input.size(0);
+  const int64_t c = input.size(1);
+  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
+  at::Tensor out = at::empty({n, c}, input.options());
+  at::Tensor mean = at::empty({c}, acc);
+  at::Tensor invstd = at::empty({c}, acc);
+  if (c == 0) return {out, mean, invstd};
+
+  const at::Tensor x = input.contiguous();
+  const at::Tensor r = residual.contiguous();
+  const at::Tensor w = weight.contiguous();
+  const at::Tensor b = bias.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        forward_impl<scalar_t, acc_t>(x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+                                      b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
+                                      mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(),
+                                      r.data_ptr<scalar_t>());
+      });
+  return {out, mean, invstd};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_backward_cpu(
+    const at::Tensor& grad_out, const at::Tensor& out, const at::Tensor& input,
+    const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean,
+    const at::Tensor& invstd) {
+  check_batch_norm_add_relu_backward_args(grad_out, out, input, weight, bias, mean, invstd);
+  const int64_t n = input.size(0);
+  const int64_t c = input.size(1);
+  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
+  at::Tensor grad_input = at::empty({n, c}, input.options());
+  at::Tensor grad_residual = at::empty({n, c}, input.options());
+  at::Tensor grad_weight = at::empty({c}, acc);
+  at::Tensor grad_bias = at::empty({c}, acc);
+  if (c == 0) return {grad_input, grad_residual, grad_weight, grad_bias};
+
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor o = out.contiguous();
+  const at::Tensor x = input.contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_backward_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        const at::Tensor w = weight.contiguous();
+        const at::Tensor mu = mean.contiguous(), inv = invstd.contiguous();
+        backward_add_impl<scalar_t, acc_t>(
+            go.data_ptr<scalar_t>(), o.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), n, c,
+            w.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
+            grad_input.data_ptr<scalar_t>(), grad_residual.data_ptr<scalar_t>(),
+            grad_weight.data_ptr<acc_t>(), grad_bias.data_ptr<acc_t>());
+      });
+  return {grad_input, grad_residual, grad_weight, grad_bias};
 }
 
 // batch_norm_relu_cat: each input is its own segment of the output's columns (and of
@@ -333,4 +487,6 @@ TORCH_LIBRARY_IMPL(pillar_ext, CPU, m) {
   m.impl("batch_norm_relu_backward", &pillar_ext::batch_norm_relu_backward_cpu);
   m.impl("batch_norm_relu_cat", &pillar_ext::batch_norm_relu_cat_cpu);
   m.impl("batch_norm_relu_cat_backward", &pillar_ext::batch_norm_relu_cat_backward_cpu);
+  m.impl("batch_norm_add_relu", &pillar_ext::batch_norm_add_relu_cpu);
+  m.impl("batch_norm_add_relu_backward", &pillar_ext::batch_norm_add_relu_backward_cpu);
 }

@@ -26,6 +26,10 @@
 //   5. backward_finalize: per channel, the partials summed in double; grad_weight,
 //      grad_bias, and the coefficients of grad_input = scale * g - shift - slope * (x - mean).
 //   6. backward_apply: grad_input, element-wise.
+// batch_norm_add_relu: pass 3 adds the residual before the ReLU; pass 4 takes the mask
+// from the forward's output (out > 0) instead of recomputing it, and stores
+// g = grad_out * mask, which is grad_residual; pass 6 reads that g back instead of
+// grad_out, so it needs no mask.
 // No atomics: the results are deterministic. No host synchronisation; the small per-channel
 // buffers come from torch's allocator; everything runs on the current stream (so CUDA graph
 // capture works). Nothing newer than sm_70 is used.
@@ -286,12 +290,14 @@ __global__ void __launch_bounds__(kFinalizeChannels* kFinalizeLanes)
   }
 }
 
-// Pass 3.
-template <typename scalar_t, typename acc_t, int VEC>
+// Pass 3. kResidual (batch_norm_add_relu): the [rows, channels] contiguous residual is
+// added to the pre-activation before the ReLU.
+template <typename scalar_t, typename acc_t, int VEC, int UNROLL, bool kResidual>
 __global__ void __launch_bounds__(kThreads)
     apply_kernel(const scalar_t* __restrict__ x, int64_t rows, int64_t channels,
                  const acc_t* __restrict__ mean, const acc_t* __restrict__ scale,
-                 const acc_t* __restrict__ bias, scalar_t* __restrict__ out, int64_t out_ld) {
+                 const acc_t* __restrict__ bias, const scalar_t* __restrict__ residual,
+                 scalar_t* __restrict__ out, int64_t out_ld) {
   const int64_t v = static_cast<int64_t>(blockIdx.y) * blockDim.x + threadIdx.x;
   if (v >= channels / VEC) return;
   const int64_t c0 = v * VEC;
@@ -303,21 +309,26 @@ __global__ void __launch_bounds__(kThreads)
     b[j] = bias[c0 + j];
   }
   const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.y;
-  for (int64_t r = first_row(); r < rows; r += kUnroll * stride) {
-    Pack<scalar_t, VEC> p[kUnroll];
+  for (int64_t r = first_row(); r < rows; r += UNROLL * stride) {
+    Pack<scalar_t, VEC> p[UNROLL];
+    Pack<scalar_t, kResidual ? VEC : 1> pr[kResidual ? UNROLL : 1];
 #pragma unroll
-    for (int u = 0; u < kUnroll; ++u) {
+    for (int u = 0; u < UNROLL; ++u) {
       const int64_t row = r + u * stride;
-      if (row < rows) p[u] = load_pack<scalar_t, VEC>(x + row * channels + c0);
+      if (row < rows) {
+        p[u] = load_pack<scalar_t, VEC>(x + row * channels + c0);
+        if constexpr (kResidual) pr[u] = load_pack<scalar_t, VEC>(residual + row * channels + c0);
+      }
     }
 #pragma unroll
-    for (int u = 0; u < kUnroll; ++u) {
+    for (int u = 0; u < UNROLL; ++u) {
       const int64_t row = r + u * stride;
       if (row >= rows) break;
       Pack<scalar_t, VEC> o;
 #pragma unroll
       for (int j = 0; j < VEC; ++j) {
-        const acc_t pre = bn_pre(static_cast<acc_t>(p[u].v[j]), mu[j], k[j], b[j]);
+        acc_t pre = bn_pre(static_cast<acc_t>(p[u].v[j]), mu[j], k[j], b[j]);
+        if constexpr (kResidual) pre = bn_add(pre, static_cast<acc_t>(pr[u].v[j]));
         o.v[j] = static_cast<scalar_t>(bn_relu(pre));
       }
       *reinterpret_cast<Pack<scalar_t, VEC>*>(out + row * out_ld + c0) = o;
@@ -325,14 +336,18 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
-// Pass 4. Dynamic shared memory: 2 * VEC acc_t per thread.
-template <typename scalar_t, typename acc_t, int VEC>
+// Pass 4. Dynamic shared memory: 2 * VEC acc_t per thread. kFromOutput
+// (batch_norm_add_relu): the mask is out > 0, read from the forward's output
+// ([rows, channels] contiguous) instead of recomputed, and g is stored to g_store
+// ([rows, channels] contiguous: the residual's gradient, which pass 6 then reads as its g).
+template <typename scalar_t, typename acc_t, int VEC, bool kFromOutput>
 __global__ void __launch_bounds__(kThreads)
     backward_partials_kernel(const scalar_t* __restrict__ grad_out, int64_t go_ld,
                              const scalar_t* __restrict__ x, int64_t rows, int64_t channels,
                              int64_t rows_per_block, const acc_t* __restrict__ weight,
                              const acc_t* __restrict__ bias, const acc_t* __restrict__ mean,
-                             const acc_t* __restrict__ invstd, acc_t* __restrict__ part_g,
+                             const acc_t* __restrict__ invstd, const scalar_t* __restrict__ out,
+                             scalar_t* __restrict__ g_store, acc_t* __restrict__ part_g,
                              acc_t* __restrict__ part_gx) {
   extern __shared__ __align__(16) unsigned char shared_raw[];
   acc_t* shared = reinterpret_cast<acc_t*>(shared_raw);
@@ -356,25 +371,37 @@ __global__ void __launch_bounds__(kThreads)
     }
     for (int64_t r = r0 + ty; r < r1; r += kUnroll * by) {
       Pack<scalar_t, VEC> px[kUnroll], pg[kUnroll];
+      Pack<scalar_t, kFromOutput ? VEC : 1> po[kFromOutput ? kUnroll : 1];
 #pragma unroll
       for (int u = 0; u < kUnroll; ++u) {
         const int64_t row = r + int64_t(u) * by;
         if (row < r1) {
           px[u] = load_pack<scalar_t, VEC>(x + row * channels + c0);
           pg[u] = load_pack<scalar_t, VEC>(grad_out + row * go_ld + c0);
+          if constexpr (kFromOutput) po[u] = load_pack<scalar_t, VEC>(out + row * channels + c0);
         }
       }
 #pragma unroll
       for (int u = 0; u < kUnroll; ++u) {
-        if (r + int64_t(u) * by >= r1) break;
+        const int64_t row = r + int64_t(u) * by;
+        if (row >= r1) break;
+        Pack<scalar_t, kFromOutput ? VEC : 1> masked;
 #pragma unroll
         for (int j = 0; j < VEC; ++j) {
           const acc_t centred = bn_sub(static_cast<acc_t>(px[u].v[j]), mu[j]);
-          const acc_t pre = bn_add(bn_mul(centred, k[j]), b[j]);
-          const acc_t g = pre > acc_t(0) ? static_cast<acc_t>(pg[u].v[j]) : acc_t(0);
+          bool on;
+          if constexpr (kFromOutput) {
+            on = static_cast<acc_t>(po[u].v[j]) > acc_t(0);
+          } else {
+            on = bn_add(bn_mul(centred, k[j]), b[j]) > acc_t(0);
+          }
+          const acc_t g = on ? static_cast<acc_t>(pg[u].v[j]) : acc_t(0);
+          if constexpr (kFromOutput) masked.v[j] = static_cast<scalar_t>(g);  // exact
           sg[j] += g;
           sgx[j] += g * centred;
         }
+        if constexpr (kFromOutput)
+          *reinterpret_cast<Pack<scalar_t, VEC>*>(g_store + row * channels + c0) = masked;
       }
     }
   }
@@ -457,8 +484,8 @@ __global__ void __launch_bounds__(kFinalizeChannels* kFinalizeLanes)
   }
 }
 
-// Pass 6.
-template <typename scalar_t, typename acc_t, int VEC, int UNROLL>
+// Pass 6. kMasked (batch_norm_add_relu): grad_out is pass 4's stored g, already masked.
+template <typename scalar_t, typename acc_t, int VEC, int UNROLL, bool kMasked>
 __global__ void __launch_bounds__(kThreads)
     backward_apply_kernel(const scalar_t* __restrict__ grad_out, int64_t go_ld,
                           const scalar_t* __restrict__ x, int64_t rows, int64_t channels,
@@ -495,8 +522,10 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll
       for (int j = 0; j < VEC; ++j) {
         const acc_t centred = bn_sub(static_cast<acc_t>(px[u].v[j]), mu[j]);
-        const acc_t pre = bn_add(bn_mul(centred, k[j]), b[j]);
-        const acc_t g = pre > acc_t(0) ? static_cast<acc_t>(pg[u].v[j]) : acc_t(0);
+        acc_t g = static_cast<acc_t>(pg[u].v[j]);
+        if constexpr (!kMasked) {
+          if (!(bn_add(bn_mul(centred, k[j]), b[j]) > acc_t(0))) g = acc_t(0);
+        }
         o.v[j] = static_cast<scalar_t>(k[j] * g - shift[j] - slope[j] * centred);
       }
       *reinterpret_cast<Pack<scalar_t, VEC>*>(grad_input + row * channels + c0) = o;
@@ -506,19 +535,25 @@ __global__ void __launch_bounds__(kThreads)
 
 // One segment's pointers: x [n, c] contiguous; out (forward) or grad_out (backward) with
 // rows `ld` apart (c for batch_norm_relu, the concatenation's width for a segment of
-// batch_norm_relu_cat); the per-channel vectors [c] at the segment's offset.
+// batch_norm_relu_cat); the per-channel vectors [c] at the segment's offset. residual
+// (forward) and out + grad_residual (backward): batch_norm_add_relu's [n, c] contiguous
+// tensors (ld == c then), null for batch_norm_relu.
 template <typename scalar_t, typename acc_t, int VEC>
 void forward_launch(const at::Tensor& like, const scalar_t* x, int64_t n, int64_t c,
                     const acc_t* weight, const acc_t* bias, double eps, scalar_t* out, int64_t ld,
-                    acc_t* mean, acc_t* invstd, cudaStream_t stream) {
+                    acc_t* mean, acc_t* invstd, const scalar_t* residual, cudaStream_t stream) {
   const ChannelLayout l = channel_layout(c, VEC);
   const dim3 block(l.bx, l.by);
   const int threads = l.bx * l.by;
   const size_t shared = sizeof(acc_t) * threads * (2 * VEC + 1);
   const auto stats = stats_partials_kernel<scalar_t, acc_t, VEC>;
-  const auto apply = apply_kernel<scalar_t, acc_t, VEC>;
+  // With a residual the apply pass holds two tensors' rows: the backward apply's unroll.
+  const bool add = residual != nullptr;
+  const auto apply = add ? apply_kernel<scalar_t, acc_t, VEC, kBackwardApplyUnroll, true>
+                         : apply_kernel<scalar_t, acc_t, VEC, kUnroll, false>;
   const RowBlocks rb = row_blocks(n, l, resident_blocks(stats, like, threads, shared));
-  const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, like, threads, 0), kUnroll);
+  const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, like, threads, 0),
+                                       add ? kBackwardApplyUnroll : kUnroll);
   const at::TensorOptions acc = like.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
   at::Tensor part = at::empty({2, rb.count, c}, acc);
   at::Tensor scale = at::empty({c}, acc);
@@ -531,21 +566,26 @@ void forward_launch(const at::Tensor& like, const scalar_t* x, int64_t n, int64_
       part_p, part_p + rb.count * c, rb.count, rb.rows_per_block, n, c, eps, weight, mean, invstd,
       scale.data_ptr<acc_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
-  apply<<<apply_blocks, block, 0, stream>>>(x, n, c, mean, scale.data_ptr<acc_t>(), bias, out, ld);
+  apply<<<apply_blocks, block, 0, stream>>>(x, n, c, mean, scale.data_ptr<acc_t>(), bias, residual,
+                                            out, ld);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 template <typename scalar_t, typename acc_t, int VEC>
 void backward_launch(const at::Tensor& like, const scalar_t* go, int64_t ld, const scalar_t* x,
                      int64_t n, int64_t c, const acc_t* weight, const acc_t* bias,
-                     const acc_t* mean, const acc_t* invstd, scalar_t* grad_input,
-                     acc_t* grad_weight, acc_t* grad_bias, cudaStream_t stream) {
+                     const acc_t* mean, const acc_t* invstd, const scalar_t* out,
+                     scalar_t* grad_residual, scalar_t* grad_input, acc_t* grad_weight,
+                     acc_t* grad_bias, cudaStream_t stream) {
   const ChannelLayout l = channel_layout(c, VEC);
   const dim3 block(l.bx, l.by);
   const int threads = l.bx * l.by;
   const size_t shared = sizeof(acc_t) * threads * 2 * VEC;
-  const auto partials = backward_partials_kernel<scalar_t, acc_t, VEC>;
-  const auto apply = backward_apply_kernel<scalar_t, acc_t, VEC, kBackwardApplyUnroll>;
+  const bool add = out != nullptr;
+  const auto partials = add ? backward_partials_kernel<scalar_t, acc_t, VEC, true>
+                            : backward_partials_kernel<scalar_t, acc_t, VEC, false>;
+  const auto apply = add ? backward_apply_kernel<scalar_t, acc_t, VEC, kBackwardApplyUnroll, true>
+                         : backward_apply_kernel<scalar_t, acc_t, VEC, kBackwardApplyUnroll, false>;
   const RowBlocks rb = row_blocks(n, l, resident_blocks(partials, like, threads, shared));
   const dim3 apply_blocks = apply_grid(n, l, resident_blocks(apply, like, threads, 0),
                                        kBackwardApplyUnroll);
@@ -554,7 +594,7 @@ void backward_launch(const at::Tensor& like, const scalar_t* go, int64_t ld, con
   at::Tensor coef = at::empty({3, c}, acc);
   acc_t* part_p = part.data_ptr<acc_t>();
   partials<<<dim3(static_cast<unsigned>(rb.count), l.groups), block, shared, stream>>>(
-      go, ld, x, n, c, rb.rows_per_block, weight, bias, mean, invstd, part_p,
+      go, ld, x, n, c, rb.rows_per_block, weight, bias, mean, invstd, out, grad_residual, part_p,
       part_p + rb.count * c);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   backward_finalize_kernel<acc_t><<<dim3(static_cast<unsigned>(ceil_div(c, kFinalizeChannels))),
@@ -562,45 +602,51 @@ void backward_launch(const at::Tensor& like, const scalar_t* go, int64_t ld, con
       part_p, part_p + rb.count * c, rb.count, n, c, weight, invstd, grad_weight, grad_bias,
       coef.data_ptr<acc_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
-  apply<<<apply_blocks, block, 0, stream>>>(go, ld, x, n, c, mean, bias, coef.data_ptr<acc_t>(),
-                                            grad_input);
+  // batch_norm_add_relu's apply reads the masked g that the partials stored, rows c apart.
+  apply<<<apply_blocks, block, 0, stream>>>(add ? grad_residual : go, add ? c : ld, x, n, c, mean,
+                                            bias, coef.data_ptr<acc_t>(), grad_input);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 // Whether a segment's rows allow the 16-byte vector: c and the row stride ld multiples of
-// it, and both tensors' segment starts 16-byte aligned.
+// it, and every given tensor's segment start 16-byte aligned (a null `extra` passes).
 template <typename scalar_t>
-bool vectorised(int64_t c, int64_t ld, const void* a, const void* b) {
+bool vectorised(int64_t c, int64_t ld, const void* a, const void* b, const void* extra = nullptr) {
   constexpr int kVec = 16 / static_cast<int>(sizeof(scalar_t));
-  return ld % kVec == 0 && vector_width<scalar_t>(c, a, b) == kVec;
+  return ld % kVec == 0 && vector_width<scalar_t>(c, a, b) == kVec &&
+         reinterpret_cast<uintptr_t>(extra) % 16 == 0;
 }
 
 template <typename scalar_t, typename acc_t>
 void forward_segment(const at::Tensor& like, const scalar_t* x, int64_t n, int64_t c,
                      const acc_t* weight, const acc_t* bias, double eps, scalar_t* out, int64_t ld,
-                     acc_t* mean, acc_t* invstd, cudaStream_t stream) {
+                     acc_t* mean, acc_t* invstd, cudaStream_t stream,
+                     const scalar_t* residual = nullptr) {
   constexpr int kVec = 16 / sizeof(scalar_t);
-  if (vectorised<scalar_t>(c, ld, x, out))
+  if (vectorised<scalar_t>(c, ld, x, out, residual))
     forward_launch<scalar_t, acc_t, kVec>(like, x, n, c, weight, bias, eps, out, ld, mean, invstd,
-                                          stream);
+                                          residual, stream);
   else
     forward_launch<scalar_t, acc_t, 1>(like, x, n, c, weight, bias, eps, out, ld, mean, invstd,
-                                       stream);
+                                       residual, stream);
 }
 
 template <typename scalar_t, typename acc_t>
 void backward_segment(const at::Tensor& like, const scalar_t* go, int64_t ld, const scalar_t* x,
                       int64_t n, int64_t c, const acc_t* weight, const acc_t* bias,
                       const acc_t* mean, const acc_t* invstd, scalar_t* grad_input,
-                      acc_t* grad_weight, acc_t* grad_bias, cudaStream_t stream) {
+                      acc_t* grad_weight, acc_t* grad_bias, cudaStream_t stream,
+                      const scalar_t* out = nullptr, scalar_t* grad_residual = nullptr) {
   constexpr int kVec = 16 / sizeof(scalar_t);
-  // grad_input is fresh from the allocator (aligned); x and grad_out decide.
-  if (vectorised<scalar_t>(c, ld, x, go))
-    backward_launch<scalar_t, acc_t, kVec>(like, go, ld, x, n, c, weight, bias, mean, invstd,
-                                           grad_input, grad_weight, grad_bias, stream);
+  // grad_input and grad_residual are fresh from the allocator (aligned); x, grad_out and
+  // out decide.
+  if (vectorised<scalar_t>(c, ld, x, go, out))
+    backward_launch<scalar_t, acc_t, kVec>(like, go, ld, x, n, c, weight, bias, mean, invstd, out,
+                                           grad_residual, grad_input, grad_weight, grad_bias,
+                                           stream);
   else
-    backward_launch<scalar_t, acc_t, 1>(like, go, ld, x, n, c, weight, bias, mean, invstd,
-                                        grad_input, grad_weight, grad_bias, stream);
+    backward_launch<scalar_t, acc_t, 1>(like, go, ld, x, n, c, weight, bias, mean, invstd, out,
+                                        grad_residual, grad_input, grad_weight, grad_bias, stream);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Tensor& input,
@@ -661,6 +707,73 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cuda(
             grad_bias.data_ptr<acc_t>(), stream);
       });
   return {grad_input, grad_weight, grad_bias};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_cuda(const at::Tensor& input,
+                                                                        const at::Tensor& residual,
+                                                                        const at::Tensor& weight,
+                                                                        const at::Tensor& bias,
+                                                                        double eps) {
+  check_batch_norm_add_relu_args(input, residual, weight, bias, eps);
+  c10::cuda::CUDAGuard guard(input.device());
+  const int64_t n = input.size(0);
+  const int64_t c = input.size(1);
+  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
+  at::Tensor out = at::empty({n, c}, input.options());
+  at::Tensor mean = at::empty({c}, acc);
+  at::Tensor invstd = at::empty({c}, acc);
+  if (c == 0) return {out, mean, invstd};
+
+  const at::Tensor x = input.contiguous();
+  const at::Tensor r = residual.contiguous();
+  const at::Tensor w = weight.contiguous();
+  const at::Tensor b = bias.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_cuda", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        forward_segment<scalar_t, acc_t>(x, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+                                         b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
+                                         mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(), stream,
+                                         r.data_ptr<scalar_t>());
+      });
+  return {out, mean, invstd};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_backward_cuda(
+    const at::Tensor& grad_out, const at::Tensor& out, const at::Tensor& input,
+    const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean,
+    const at::Tensor& invstd) {
+  check_batch_norm_add_relu_backward_args(grad_out, out, input, weight, bias, mean, invstd);
+  c10::cuda::CUDAGuard guard(input.device());
+  const int64_t n = input.size(0);
+  const int64_t c = input.size(1);
+  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
+  at::Tensor grad_input = at::empty({n, c}, input.options());
+  at::Tensor grad_residual = at::empty({n, c}, input.options());
+  at::Tensor grad_weight = at::empty({c}, acc);
+  at::Tensor grad_bias = at::empty({c}, acc);
+  if (c == 0) return {grad_input, grad_residual, grad_weight, grad_bias};
+
+  const at::Tensor go = grad_out.contiguous();
+  const at::Tensor o = out.contiguous();
+  const at::Tensor x = input.contiguous();
+  const at::Tensor w = weight.contiguous();
+  const at::Tensor b = bias.contiguous();
+  const at::Tensor mu = mean.contiguous();
+  const at::Tensor inv = invstd.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_backward_cuda", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        backward_segment<scalar_t, acc_t>(
+            x, go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+            b.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
+            grad_input.data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>(),
+            grad_bias.data_ptr<acc_t>(), stream, o.data_ptr<scalar_t>(),
+            grad_residual.data_ptr<scalar_t>());
+      });
+  return {grad_input, grad_residual, grad_weight, grad_bias};
 }
 
 // batch_norm_relu_cat: each input is its own segment of the output's columns (and of
@@ -745,4 +858,6 @@ TORCH_LIBRARY_IMPL(pillar_ext, CUDA, m) {
   m.impl("batch_norm_relu_backward", &pillar_ext::batch_norm_relu_backward_cuda);
   m.impl("batch_norm_relu_cat", &pillar_ext::batch_norm_relu_cat_cuda);
   m.impl("batch_norm_relu_cat_backward", &pillar_ext::batch_norm_relu_cat_backward_cuda);
+  m.impl("batch_norm_add_relu", &pillar_ext::batch_norm_add_relu_cuda);
+  m.impl("batch_norm_add_relu_backward", &pillar_ext::batch_norm_add_relu_backward_cuda);
 }

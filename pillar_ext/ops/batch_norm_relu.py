@@ -1,5 +1,7 @@
 """``batch_norm_relu``: training-mode BatchNorm over the rows of ``[N, C]``, then ReLU, fused
-(the Linear -> BatchNorm1d -> ReLU of the per-point MLPs)."""
+(the Linear -> BatchNorm1d -> ReLU of the per-point MLPs); ``batch_norm_relu_cat`` (several
+inputs normalised into their concatenation) and ``batch_norm_add_relu`` (a residual added
+before the ReLU: a basic block's second norm)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from .. import _loader
 from .._loader import use_compiled
 from ..reference.batch_norm_relu import (
     accumulation_dtype,
+    batch_norm_add_relu_reference,
     batch_norm_relu_cat_reference,
     batch_norm_relu_reference,
 )
@@ -158,6 +161,52 @@ def batch_norm_relu_cat(
     return batch_norm_relu_cat_reference(inputs, weight, bias, eps)
 
 
+def batch_norm_add_relu(
+    input: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float = 1e-5
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``relu(batch_norm(input, weight, bias, training=True, eps=eps) + residual)`` in one op,
+    with the batch statistics of ``input``: a residual block's second batch norm, its
+    shortcut sum and its ReLU (:class:`pillar_od.model.view_net.BasicBlock`).
+
+    Args:
+        input: as :func:`batch_norm_relu`.
+        residual: ``[N, C]``, input's dtype and device (the shortcut); made contiguous first
+            if it is not.
+        weight, bias, eps: as :func:`batch_norm_relu`.
+
+    Returns:
+        ``(out, mean, invstd)``: ``out [N, C]`` in input's dtype,
+        ``relu((input - mean) * invstd * weight + bias + residual)`` computed in the
+        accumulation dtype and rounded once; ``mean`` and ``invstd`` as
+        :func:`batch_norm_relu` (of ``input`` alone; the residual is not normalised).
+
+    Gradient: ``out`` is differentiable for input, residual, weight and bias. The ReLU mask
+    is ``out > 0``, read from the saved output as torch's ReLU backward reads its result
+    (no extra memory where the next layer keeps that output for its own backward anyway),
+    and the residual's gradient is ``grad_out`` under that mask. Not differentiable twice.
+    Deterministic on either backend.
+
+    Raises:
+        ValueError: the cases of :func:`batch_norm_relu`, and a residual that is not a
+            tensor of input's shape, dtype and device.
+    """
+    check_tensor("input", input, dims=2, dtypes=FLOAT_DTYPES)
+    if input.shape[0] < 2:
+        raise ValueError(
+            "input: training statistics need at least 2 rows (as torch's BatchNorm refuses 1 value "
+            f"per channel), got shape {tuple(input.shape)}"
+        )
+    check_tensor("residual", residual, dims=2, dtypes=(input.dtype,))
+    if residual.shape != input.shape:
+        raise ValueError(f"residual must have the shape of input {tuple(input.shape)}, got {tuple(residual.shape)}")
+    check_same_device(input=input, residual=residual)
+    weight, bias, eps = _checked_parameters(input, weight, bias, eps, input.shape[1], "the columns of input")
+    input, residual = input.contiguous(), residual.contiguous()
+    if use_compiled("batch_norm_add_relu", input.device):
+        return torch.ops.pillar_ext.batch_norm_add_relu(input, residual, weight, bias, eps)
+    return batch_norm_add_relu_reference(input, residual, weight, bias, eps)
+
+
 # Fake kernels (shapes for torch.compile and meta tensors) and autograd of the compiled op.
 # A library built before the op existed runs its reference instead.
 if _loader.LOADED and hasattr(torch.ops.pillar_ext, "batch_norm_relu"):
@@ -253,4 +302,57 @@ if _loader.LOADED and hasattr(torch.ops.pillar_ext, "batch_norm_relu_cat"):
         "pillar_ext::batch_norm_relu_cat",
         _batch_norm_relu_cat_backward,
         setup_context=_batch_norm_relu_cat_setup_context,
+    )
+
+
+if _loader.LOADED and hasattr(torch.ops.pillar_ext, "batch_norm_add_relu"):
+
+    @torch.library.register_fake("pillar_ext::batch_norm_add_relu")
+    def _batch_norm_add_relu_fake(input, residual, weight, bias, eps):
+        acc = accumulation_dtype(input.dtype)
+        channels = input.shape[1]
+        return (
+            input.new_empty(input.shape),
+            input.new_empty((channels,), dtype=acc),
+            input.new_empty((channels,), dtype=acc),
+        )
+
+    @torch.library.register_fake("pillar_ext::batch_norm_add_relu_backward")
+    def _batch_norm_add_relu_backward_fake(grad_out, out, input, weight, bias, mean, invstd):
+        channels = input.shape[1]
+        return (
+            input.new_empty(input.shape),
+            input.new_empty(input.shape),
+            mean.new_empty((channels,)),
+            mean.new_empty((channels,)),
+        )
+
+    def _batch_norm_add_relu_setup_context(ctx, inputs, output):
+        input, _, weight, bias, _ = inputs
+        out, mean, invstd = output
+        # out, not the residual: the mask is out > 0 (and the next layer keeps out anyway).
+        ctx.save_for_backward(out, input, weight, bias, mean, invstd)
+        ctx.mark_non_differentiable(mean, invstd)
+        ctx.set_materialize_grads(False)
+
+    def _batch_norm_add_relu_backward(ctx, grad_out, _grad_mean, _grad_invstd):
+        if grad_out is None:  # out took no gradient: nothing flows back
+            return None, None, None, None, None
+        out, input, weight, bias, mean, invstd = ctx.saved_tensors
+        grad_input, grad_residual, grad_weight, grad_bias = torch.ops.pillar_ext.batch_norm_add_relu_backward(
+            grad_out.contiguous(), out, input, weight, bias, mean, invstd
+        )
+        needs = ctx.needs_input_grad
+        return (
+            grad_input if needs[0] else None,
+            grad_residual if needs[1] else None,
+            grad_weight if needs[2] else None,
+            grad_bias if needs[3] else None,
+            None,
+        )
+
+    torch.library.register_autograd(
+        "pillar_ext::batch_norm_add_relu",
+        _batch_norm_add_relu_backward,
+        setup_context=_batch_norm_add_relu_setup_context,
     )

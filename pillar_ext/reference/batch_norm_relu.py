@@ -1,4 +1,5 @@
-"""Reference of ``batch_norm_relu`` and its backward, in plain torch."""
+"""References of ``batch_norm_relu``, ``batch_norm_relu_cat`` and ``batch_norm_add_relu``
+and their backwards, in plain torch."""
 
 from __future__ import annotations
 
@@ -58,17 +59,65 @@ def batch_norm_relu_backward_reference(
     Returns ``(grad_input [N, C] in input's dtype, grad_weight [C], grad_bias [C])``.
     """
     acc = mean.dtype
-    x = input.to(acc)
     g_out = grad_out.to(acc)
-    n = x.shape[0]
-    centred = x - mean
-    pre = centred * (weight * invstd) + bias
+    pre = (input.to(acc) - mean) * (weight * invstd) + bias
     g = torch.where(pre > 0, g_out, torch.zeros_like(g_out))
-    xhat = centred * invstd
+    return _batch_norm_backward(g, input, weight, mean, invstd)
+
+
+def _batch_norm_backward(
+    g: torch.Tensor, input: torch.Tensor, weight: torch.Tensor, mean: torch.Tensor, invstd: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(grad_input, grad_weight, grad_bias)`` of a training batch norm given the gradient
+    ``g [N, C]`` (accumulation dtype) at its output, after the ReLU's mask."""
+    x = input.to(mean.dtype)
+    n = x.shape[0]
+    xhat = (x - mean) * invstd
     grad_bias = g.sum(dim=0)
     grad_weight = (g * xhat).sum(dim=0)
     grad_input = weight * invstd * (g - grad_bias / n - xhat * grad_weight / n)
     return grad_input.to(input.dtype), grad_weight, grad_bias
+
+
+def batch_norm_add_relu_reference(
+    input: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``relu(batch_norm(input) + residual)``: :func:`batch_norm_relu_reference` with
+    ``residual [N, C]`` (input's dtype) added to the pre-activation, in the accumulation
+    dtype, before the ReLU; ``out`` rounded once. The same statistics (of ``input`` alone)
+    and the same roundings as the kernels: ``((x - mean) * scale + bias) + residual``."""
+    x = input.to(accumulation_dtype(input.dtype))
+    mean = x.mean(dim=0)
+    centred = x - mean
+    var = centred.square().mean(dim=0)
+    invstd = 1.0 / torch.sqrt(var + eps)
+    pre = centred * (weight * invstd) + bias + residual.to(x.dtype)
+    out = torch.relu(pre).to(input.dtype)
+    return out, mean.detach(), invstd.detach()
+
+
+def batch_norm_add_relu_backward_reference(
+    grad_out: torch.Tensor,
+    out: torch.Tensor,
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    mean: torch.Tensor,
+    invstd: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of ``batch_norm_add_relu``'s ``out`` given the forward's ``out`` and
+    statistics: g = grad_out where ``out > 0`` (else 0; as torch's ReLU backward reads its
+    result), ``grad_residual = g`` (input's dtype: exact, each value grad_out's or 0), and
+    grad_input, grad_weight, grad_bias from g as in :func:`batch_norm_relu_backward_reference`.
+    ``bias`` takes no part (the mask comes from ``out``) and is accepted for symmetry.
+
+    Returns ``(grad_input [N, C], grad_residual [N, C], grad_weight [C], grad_bias [C])``.
+    """
+    del bias
+    g_out = grad_out.to(mean.dtype)
+    g = torch.where(out > 0, g_out, torch.zeros_like(g_out))
+    grad_input, grad_weight, grad_bias = _batch_norm_backward(g, input, weight, mean, invstd)
+    return grad_input, g.to(input.dtype), grad_weight, grad_bias
 
 
 def batch_norm_relu_cat_reference(
