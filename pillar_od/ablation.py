@@ -140,6 +140,7 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, str], object] = {
     ("train", "crop_in_loader"): True,
     # How the view CNNs' branch batch norms are computed, not what: off is the old path.
     ("train", "branch_norm_cat"): False,
+    ("train", "fused_residual_norm"): False,
 }
 
 

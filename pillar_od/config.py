@@ -631,6 +631,12 @@ class TrainConfig:
     # before the gather; the same result up to float rounding. Off by default until measured
     # on a GPU (docs/benchmarks.md).
     branch_norm_cat: bool = False
+    # The view CNNs' basic blocks' second batch norm, shortcut sum and ReLU as one op
+    # (pillar_ext.batch_norm_add_relu, pillar_od.model.layers.batch_norm_add_relu_2d) where
+    # the fused batch norm applies (CUDA training), instead of torch's (Inductor's) batch
+    # norm, sum and ReLU; the same result up to float rounding. Off by default until
+    # measured on a GPU (docs/benchmarks.md).
+    fused_residual_norm: bool = False
     # The detection task's targets assigned in the DataLoader's workers, on the CPU, for
     # the tasks whose targets do not depend on the forward (DetectionTask.
     # targets_before_forward): the step then launches none of their kernels and has no

@@ -62,7 +62,7 @@ from .distributed import (
 from .ema import ModelEMA, warn_if_too_short
 from .evaluation import EvalResult, evaluate_detector
 from .model import PillarOD, PointRange, output_grid
-from .model.view_net import set_branch_norm_cat
+from .model.view_net import set_branch_norm_cat, set_fused_residual_norm
 from .progress import Progress
 from .schedule import TimeBudget, WarmupCosine
 from .task import DetectionTask, build_task
@@ -318,6 +318,7 @@ def build_state(cfg: Config, dist: DistInfo, steps_per_epoch: int, amp_dtype: to
         model = cast(PillarOD, convert_sync_batchnorm(model, device))  # converts the BatchNorms inside, in place
     model.channels_last = tc.channels_last
     set_branch_norm_cat(model, tc.branch_norm_cat)
+    set_fused_residual_norm(model, tc.fused_residual_norm)
     # Module.to takes memory_format (torch's overloads for it omit the keyword).
     model = model.to(device, memory_format=torch.channels_last if tc.channels_last else torch.contiguous_format)  # type: ignore[call-overload]
     ema = ModelEMA(model, tc.ema_decay)

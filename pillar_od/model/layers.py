@@ -69,6 +69,32 @@ def batch_norm_relu_2d(norm: nn.BatchNorm2d, x: torch.Tensor, fused: bool | None
     return rows.view(b, h, w, c).permute(0, 3, 1, 2)
 
 
+def batch_norm_add_relu_2d(
+    norm: nn.BatchNorm2d, x: torch.Tensor, residual: torch.Tensor, fused: bool | None = None
+) -> torch.Tensor:
+    """``relu(norm(x) + residual)`` for canvases ``x, residual [B, C, H, W]`` (a basic block's
+    second batch norm, shortcut sum and ReLU). Where :func:`batch_norm_relu_2d` would fuse
+    and the residual is a channels-last canvas of ``x``'s shape and dtype too, both go
+    through :func:`pillar_ext.batch_norm_add_relu` as ``[B * H * W, C]`` rows (views, no
+    copy), and ``norm``'s running statistics advance as its own forward would advance them;
+    otherwise torch's batch norm, the sum and an in-place ReLU."""
+    fusable = (
+        x.dim() == 4
+        and x.is_contiguous(memory_format=torch.channels_last)
+        and residual.shape == x.shape
+        and residual.dtype == x.dtype
+        and residual.is_contiguous(memory_format=torch.channels_last)
+        and fuses_batch_norm(norm, x, fused)
+    )
+    if not fusable:
+        return (norm(x) + residual).relu_()
+    b, c, h, w = x.shape
+    rows, residual_rows = (t.permute(0, 2, 3, 1).reshape(b * h * w, c) for t in (x, residual))
+    out, mean, invstd = pillar_ext.batch_norm_add_relu(rows, residual_rows, norm.weight, norm.bias, eps=norm.eps)
+    _advance_running_statistics(norm, mean, invstd, b * h * w)
+    return out.view(b, h, w, c).permute(0, 3, 1, 2)
+
+
 def upsample(in_channels: int, out_channels: int, factor: int, kernel: int = 0, bn_relu: bool = True) -> nn.Module:
     """Upsampling by an integer ``factor``: ``[B, in, H, W] -> [B, out, H * factor, W * factor]``.
 

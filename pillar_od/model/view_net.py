@@ -15,7 +15,15 @@ import torch
 from torch import nn
 
 from ..config import ViewNetConfig
-from .layers import LayerBNReLU, batch_norm_relu_2d, cell_linear, fuses_branch_norms, normalised_cell_linear, upsample
+from .layers import (
+    LayerBNReLU,
+    batch_norm_add_relu_2d,
+    batch_norm_relu_2d,
+    cell_linear,
+    fuses_branch_norms,
+    normalised_cell_linear,
+    upsample,
+)
 
 
 class BasicBlock(nn.Module):
@@ -33,14 +41,18 @@ class BasicBlock(nn.Module):
             self.shortcut = nn.Sequential(
                 nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False), nn.BatchNorm2d(out_channels)
             )
-        # The first BN + ReLU as one op in CUDA training (see batch_norm_relu_2d); the second
-        # is followed by the residual sum, which Inductor fuses with it.
+        # The first BN + ReLU as one op in CUDA training (see batch_norm_relu_2d).
         self.fused_batch_norm: bool | None = None
+        # The second BN, the shortcut sum and the ReLU as one op too, where the first fuses
+        # (batch_norm_add_relu_2d); else Inductor fuses them. Off unless set
+        # (train.fused_residual_norm): not yet measured on a GPU.
+        self.fused_residual_norm = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = batch_norm_relu_2d(self.bn1, self.conv1(x), self.fused_batch_norm)
-        y = self.bn2(self.conv2(y))
-        return self.relu(y + self.shortcut(x))
+        y = self.conv2(batch_norm_relu_2d(self.bn1, self.conv1(x), self.fused_batch_norm))
+        if self.fused_residual_norm:
+            return batch_norm_add_relu_2d(self.bn2, y, self.shortcut(x), self.fused_batch_norm)
+        return self.relu(self.bn2(y) + self.shortcut(x))
 
 
 class ViewNet(nn.Module):
@@ -148,3 +160,10 @@ def set_branch_norm_cat(module: nn.Module, on: bool) -> None:
     for m in module.modules():
         if isinstance(m, ViewNet):
             m.branch_norm_cat = on
+
+
+def set_fused_residual_norm(module: nn.Module, on: bool) -> None:
+    """Sets :attr:`BasicBlock.fused_residual_norm` on every basic block under ``module``."""
+    for m in module.modules():
+        if isinstance(m, BasicBlock):
+            m.fused_residual_norm = on

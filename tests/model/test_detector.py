@@ -14,7 +14,7 @@ from pillar_od.model import PillarOD, layers
 from pillar_od.model import view_net as view_net_module
 from pillar_od.model.detector import union_of_intervals
 from pillar_od.model.pointnet import gather_from_canvas
-from pillar_od.model.view_net import set_branch_norm_cat
+from pillar_od.model.view_net import set_branch_norm_cat, set_fused_residual_norm
 from pillar_od.task import HEAD_TYPES, build_task
 from pillar_od.task.anchor import ANCHOR_HEADINGS
 
@@ -515,5 +515,48 @@ def test_branch_norm_cat_trains_the_whole_detector_as_the_branch_by_branch_path(
     for (name, a), (_, b) in zip(together.named_parameters(), apart.named_parameters()):
         scale = b.grad.abs().max().item() if b.grad is not None else 0.0
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-4 * scale + 1e-7, msg=name)
+    for (name, a), (_, b) in zip(together.named_buffers(), apart.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_fused_residual_norm_trains_the_whole_detector_as_the_separate_ops():
+    """train.fused_residual_norm: every view CNN basic block's second batch norm, shortcut
+    sum and ReLU as one op, forced on the CPU (fused batch norms, as CUDA training runs
+    them), against the same model with the separate ops: one training step's loss, every
+    gradient and every running statistic agree, and the op ran in every block."""
+    cfg = tiny_config()
+    torch.manual_seed(7)
+    together = PillarOD(cfg.model).to(memory_format=torch.channels_last).train()
+    apart = copy.deepcopy(together)
+    for model in (together, apart):
+        layers.set_fused_batch_norm(model, True)
+    set_fused_residual_norm(together, True)
+    batch = batch_of_two(num_pedestrians=0)
+    task = build_task(cfg)
+    calls = []
+    original = layers.pillar_ext.batch_norm_add_relu
+    layers.pillar_ext.batch_norm_add_relu = lambda *a, **k: calls.append(1) or original(*a, **k)
+    try:
+        loss = task.loss(together(batch.points, batch.point_batch, batch.batch_size), batch).total
+    finally:
+        layers.pillar_ext.batch_norm_add_relu = original
+    blocks = len(cfg.model.view_net.strides) * cfg.model.view_net.blocks * len(together.views)
+    assert len(calls) == blocks, (len(calls), blocks)
+    loss_apart = task.loss(apart(batch.points, batch.point_batch, batch.batch_size), batch).total
+    torch.testing.assert_close(loss, loss_apart, rtol=1e-5, atol=1e-6)
+    loss.backward()
+    loss_apart.backward()
+    # The op rounds the normalised value plus the residual once, torch twice. In float32
+    # those last-bit differences (1e-6 in the head outputs) flip a ReLU mask or two in the
+    # regression head, at the grid's few positive cells, which moves the gradients of every
+    # layer below it by 1-3%. So the gradients are held to 5% of their norm here (a lost or
+    # doubled shortcut gradient is off by far more), and the op's arithmetic to 1e-10 by the
+    # float64 view-CNN test (tests/model/test_layers.py).
+    for (name, a), (_, b) in zip(together.named_parameters(), apart.named_parameters()):
+        if b.grad is None:
+            assert a.grad is None, name
+            continue
+        assert a.grad is not None, name
+        assert (a.grad - b.grad).norm() <= 5e-2 * b.grad.norm() + 1e-7, name
     for (name, a), (_, b) in zip(together.named_buffers(), apart.named_buffers()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)

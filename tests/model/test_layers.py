@@ -23,7 +23,7 @@ from pillar_od.model.layers import (
     upsample,
     uses_patch_product,
 )
-from pillar_od.model.view_net import ViewNet, set_branch_norm_cat
+from pillar_od.model.view_net import BasicBlock, ViewNet, set_branch_norm_cat, set_fused_residual_norm
 
 from .conftest import tiny_config
 
@@ -701,3 +701,114 @@ def test_branch_norm_cat_on_cuda_eager_and_compiled():
         torch.testing.assert_close(gw, want_w, rtol=1e-3, atol=1e-3 * want_w.abs().max().item())
         for (name, a), (_, b) in zip(net.named_buffers(), want_net.named_buffers()):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4, msg=lambda m, n=name: f"{n}: {m}")
+
+
+def _residual_view_nets(device="cpu", dtype=torch.float64):
+    """A view CNN twice with the same state and every batch norm forced fused, the first
+    with fused_residual_norm on. Stage widths 6 -> 8 give the first block a projection
+    shortcut (a batch norm of its own) and the later ones identity shortcuts."""
+    torch.manual_seed(12)
+    net = ViewNet(6, ViewNetConfig(channels=8, upsample_channels=8, strides=(1, 2, 2), blocks=2)).to(
+        device, dtype, memory_format=torch.channels_last
+    )
+    _spread_batch_norms(net)
+    apart = copy.deepcopy(net)
+    set_fused_batch_norm(net, True)
+    set_fused_batch_norm(apart, True)
+    set_fused_residual_norm(net, True)
+    return net, apart
+
+
+def test_fused_residual_norm_equals_the_separate_block_ops():
+    """Basic blocks with their second batch norm, shortcut sum and ReLU as one op
+    (pillar_ext.batch_norm_add_relu), against torch's batch norm, sum and ReLU: the same
+    output, input gradient, parameter gradients and running statistics; the op ran once per
+    block; and in evaluation the blocks take the separate ops again."""
+    together, apart = _residual_view_nets()
+    blocks = sum(isinstance(m, BasicBlock) for m in together.modules())
+    assert blocks == 6
+    calls = []
+    original = layers.pillar_ext.batch_norm_add_relu
+    x = (torch.randn(2, 6, 16, 16, dtype=torch.float64) * 2).contiguous(memory_format=torch.channels_last)
+    results = []
+    for net in (together, apart):
+        xi = x.clone().requires_grad_()
+        try:
+            layers.pillar_ext.batch_norm_add_relu = lambda *a, **k: calls.append(1) or original(*a, **k)
+            out = net(xi)
+        finally:
+            layers.pillar_ext.batch_norm_add_relu = original
+        out.backward(torch.randn(out.shape, generator=torch.Generator().manual_seed(3), dtype=out.dtype))
+        results.append((out, xi.grad))
+    assert len(calls) == blocks, "the separate-op net took the op, or the other did not in every block"
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    for (name, a), (_, b) in zip(together.named_parameters(), apart.named_parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10, msg=name)
+    for (name, a), (_, b) in zip(together.named_buffers(), apart.named_buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+    together.eval(), apart.eval()
+    try:
+        layers.pillar_ext.batch_norm_add_relu = lambda *a, **k: calls.append(1) or original(*a, **k)
+        with torch.no_grad():
+            # The running statistics agree to rounding (the op's come from invstd).
+            torch.testing.assert_close(together(x), apart(x), rtol=1e-10, atol=1e-10)
+    finally:
+        layers.pillar_ext.batch_norm_add_relu = original
+    assert len(calls) == blocks, "evaluation (running statistics) took the training op"
+
+
+def test_batch_norm_add_relu_2d_falls_back_unless_both_canvases_allow_the_op():
+    """A residual that is not a channels-last canvas of x's shape and dtype, or a batch
+    norm that would not fuse, takes torch's ops: the same values as the op's path."""
+    torch.manual_seed(13)
+    norm = nn.BatchNorm2d(4).double()
+    _spread_batch_norms(norm)
+    x = torch.randn(2, 4, 5, 5, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
+    r = torch.randn(2, 4, 5, 5, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
+    calls = []
+    original = layers.pillar_ext.batch_norm_add_relu
+    layers.pillar_ext.batch_norm_add_relu = lambda *a, **k: calls.append(1) or original(*a, **k)
+    try:
+        want = layers.batch_norm_add_relu_2d(copy.deepcopy(norm), x, r, True)
+        assert calls == [1]
+        for residual, fused in ((r.contiguous(), True), (r, False), (r, None)):
+            got = layers.batch_norm_add_relu_2d(copy.deepcopy(norm), x, residual, fused)
+            torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        assert calls == [1], "a contiguous residual, fused=False or the CPU default took the op"
+    finally:
+        layers.pillar_ext.batch_norm_add_relu = original
+    torch.testing.assert_close(want, torch.relu(copy.deepcopy(norm)(x) + r), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.cuda
+def test_fused_residual_norm_on_cuda_eager_and_compiled():
+    """On CUDA (the op's CUDA kernels, fused by default), float32 and bf16 autocast: the
+    one-op blocks, eager and compiled, against the separate ops."""
+    together, apart = _residual_view_nets("cuda", torch.float32)
+    set_fused_batch_norm(together, None)
+    set_fused_batch_norm(apart, None)
+    compiled = copy.deepcopy(together)
+    compiled.compile(dynamic=False)
+    x = (torch.randn(4, 6, 64, 64, device="cuda") * 2).contiguous(memory_format=torch.channels_last)
+    g = torch.randn(4, 24, 64, 64, device="cuda")
+    results = []
+    for net in (together, compiled, apart):
+        xi = x.clone().requires_grad_()
+        out = net(xi)
+        out.backward(g)
+        results.append((out, xi.grad, net))
+    *variants, (want_out, want_x, want_net) = results
+    for out, gx, net in variants:
+        torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(gx, want_x, rtol=1e-3, atol=1e-3 * want_x.abs().max().item())
+        for (name, a), (_, b) in zip(net.named_parameters(), want_net.named_parameters()):
+            scale = b.grad.abs().max().item()
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-3 * scale, msg=name)
+        for (name, a), (_, b) in zip(net.named_buffers(), want_net.named_buffers()):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4, msg=name)
+    with torch.autocast("cuda", torch.bfloat16):
+        fused_bf16 = together(x)
+        plain_bf16 = apart(x)
+    assert fused_bf16.dtype == plain_bf16.dtype == torch.bfloat16
+    torch.testing.assert_close(fused_bf16.float(), plain_bf16.float(), rtol=5e-2, atol=5e-2)
