@@ -451,7 +451,8 @@ def norm_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
 
 
 def canvas_norm_cases(device: torch.device, scale: float, sets: int) -> list[Case]:
-    """batch_norm_relu on canvases: a view CNN's BatchNorm2d + ReLU in training, over a
+    """batch_norm_relu and batch_norm_add_relu on canvases: a view CNN's BatchNorm2d + ReLU
+    (and a basic block's BatchNorm2d + shortcut sum + ReLU) in training, over a
     channels-last ``[B, C, H, W]`` bf16 canvas read as its ``[B * H * W, C]`` rows (what
     :func:`pillar_od.model.layers.batch_norm_relu_2d` does), against the same batch norm +
     ReLU compiled by Inductor (what the compiled view CNNs ran before), forward + backward.
@@ -500,6 +501,41 @@ def canvas_norm_cases(device: torch.device, scale: float, sets: int) -> list[Cas
                 peer,
                 "Inductor-compiled batch_norm + relu",
                 5 * element,
+            )
+        )
+
+        # A basic block's second batch norm + shortcut sum + ReLU (train.fused_residual_norm).
+        residuals = [
+            torch.randn(shape, generator=g).to(torch.bfloat16).to(device).contiguous(memory_format=cl).requires_grad_()
+            for _ in range(sets)
+        ]
+
+        def torch_block(x, r, w=weight, b=bias):
+            return torch.relu(F.batch_norm(x, None, None, w, b, training=True) + r)
+
+        compiled_block = torch.compile(torch_block, dynamic=False)
+
+        def ours_add(k, leaves=leaves, residuals=residuals, grads=grads, w=weight, bias=bias, shape=shape):
+            x, r = leaves[k], residuals[k]
+            n, ch, hh, ww = shape
+            rows, residual_rows = (t.permute(0, 2, 3, 1).reshape(n * hh * ww, ch) for t in (x, r))
+            out_rows, _, _ = pillar_ext.batch_norm_add_relu(rows, residual_rows, w, bias)
+            out = out_rows.view(n, hh, ww, ch).permute(0, 3, 1, 2)
+            return torch.autograd.grad(out, (x, r, w, bias), grads[k])
+
+        def peer_add(k, leaves=leaves, residuals=residuals, grads=grads, w=weight, bias=bias, fn=compiled_block):
+            return torch.autograd.grad(fn(leaves[k], residuals[k]), (leaves[k], residuals[k], w, bias), grads[k])
+
+        # The floor: forward x and the residual read, out written; backward grad_out, x and
+        # the mask's source read, grad_input and grad_residual written.
+        cases.append(
+            Case(
+                "batch_norm_add_relu canvas fwd+bwd",
+                f"[{b}, {c}, {h}, {w}] bf16 channels-last",
+                ours_add,
+                peer_add,
+                "Inductor-compiled batch_norm + add + relu",
+                8 * element,
             )
         )
     return cases
