@@ -125,11 +125,12 @@ void forward_impl(const scalar_t* x_p, int64_t n, int64_t c, const acc_t* w_p, c
   });
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cpu(const at::Tensor& input,
-                                                                   const at::Tensor& weight,
-                                                                   const at::Tensor& bias,
-                                                                   double eps) {
-  check_batch_norm_relu_args(input, weight, bias, eps);
+// batch_norm_relu's and batch_norm_add_relu's forward, their arguments checked; residual
+// undefined for batch_norm_relu.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> forward_op(const at::Tensor& input,
+                                                          const at::Tensor& residual,
+                                                          const at::Tensor& weight,
+                                                          const at::Tensor& bias, double eps) {
   const int64_t n = input.size(0);
   const int64_t c = input.size(1);
   const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
@@ -139,6 +140,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cpu(const at::Ten
   if (c == 0) return {out, mean, invstd};
 
   const at::Tensor x = input.contiguous();
+  const at::Tensor r = residual.defined() ? residual.contiguous() : residual;
   const at::Tensor w = weight.contiguous();
   const at::Tensor b = bias.contiguous();
   AT_DISPATCH_FLOATING_TYPES_AND2(
@@ -146,9 +148,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cpu(const at::Ten
         using acc_t = at::opmath_type<scalar_t>;
         forward_impl<scalar_t, acc_t>(x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
                                       b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
-                                      mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>());
+                                      mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(),
+                                      r.defined() ? r.data_ptr<scalar_t>() : nullptr);
       });
   return {out, mean, invstd};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cpu(const at::Tensor& input,
+                                                                   const at::Tensor& weight,
+                                                                   const at::Tensor& bias,
+                                                                   double eps) {
+  check_batch_norm_relu_args(input, weight, bias, eps);
+  return forward_op(input, at::Tensor(), weight, bias, eps);
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_cpu(const at::Tensor& input,
+                                                                       const at::Tensor& residual,
+                                                                       const at::Tensor& weight,
+                                                                       const at::Tensor& bias,
+                                                                       double eps) {
+  check_batch_norm_add_relu_args(input, residual, weight, bias, eps);
+  return forward_op(input, residual, weight, bias, eps);
 }
 
 // One row: g = grad_out where the recomputed pre-activation is > 0 (else 0), and x - mean.
@@ -193,11 +213,34 @@ void merge_backward_sums(const std::vector<double>& part_g, const std::vector<do
   }
 }
 
+// One row of batch_norm_add_relu's backward: g = grad_out where out > 0 (else 0), stored
+// (it is grad_residual), and x - mean.
+template <typename scalar_t, typename acc_t>
+inline void output_masked_gradient_row(const scalar_t* __restrict__ row,
+                                       const scalar_t* __restrict__ grow,
+                                       const scalar_t* __restrict__ orow,
+                                       const acc_t* __restrict__ mean, int64_t c,
+                                       scalar_t* __restrict__ g_row, acc_t* __restrict__ g_out,
+                                       acc_t* __restrict__ centred_out) {
+  for (int64_t j = 0; j < c; ++j) {
+    const acc_t grad = static_cast<acc_t>(grow[j]);
+    const acc_t g = static_cast<acc_t>(orow[j]) > acc_t(0) ? grad : acc_t(0);
+    g_row[j] = static_cast<scalar_t>(g);  // exact: grad_out's own value, or 0
+    g_out[j] = g;
+    centred_out[j] = bn_sub(static_cast<acc_t>(row[j]), mean[j]);
+  }
+}
+
 // grad_out rows go_ld apart (as forward_impl's out); x and grad_input [n, c] contiguous.
+// out_p and gr_p, both or neither (batch_norm_add_relu): the forward's output, whose
+// out > 0 is the mask, and grad_residual, both [n, c] contiguous; pass 1 stores
+// g = grad_out * mask there while it sums, and pass 2 reads g back instead of grad_out and a
+// recomputed mask.
 template <typename scalar_t, typename acc_t>
 void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int64_t n, int64_t c,
                    const acc_t* w_p, const acc_t* b_p, const acc_t* mean_p, const acc_t* invstd_p,
-                   scalar_t* gi_p, acc_t* gw_p, acc_t* gb_p) {
+                   scalar_t* gi_p, acc_t* gw_p, acc_t* gb_p, const scalar_t* out_p = nullptr,
+                   scalar_t* gr_p = nullptr) {
   std::vector<acc_t> scale(c);
   for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
 
@@ -217,10 +260,13 @@ void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int
       const int64_t r0 = k * kChunkRows;
       const int64_t count = chunk_rows(k, n);
       for (int64_t i = 0; i < count; ++i) {
-        const scalar_t* row = x_p + (r0 + i) * c;
-        const scalar_t* grow = go_p + (r0 + i) * go_ld;
-        masked_gradient_row(row, grow, mean_p, scale.data(), b_p, c, row_g.data(),
-                            row_centred.data());
+        const int64_t row = r0 + i;
+        if (out_p == nullptr)
+          masked_gradient_row(x_p + row * c, go_p + row * go_ld, mean_p, scale.data(), b_p, c,
+                              row_g.data(), row_centred.data());
+        else
+          output_masked_gradient_row(x_p + row * c, go_p + row * go_ld, out_p + row * c, mean_p, c,
+                                     gr_p + row * c, row_g.data(), row_centred.data());
         for (int64_t j = 0; j < c; ++j) {
           const double g = static_cast<double>(row_g[j]);
           sg[j] += g;
@@ -238,144 +284,68 @@ void backward_impl(const scalar_t* go_p, int64_t go_ld, const scalar_t* x_p, int
   at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1; ++i) {
       const scalar_t* row = x_p + i * c;
-      const scalar_t* grow = go_p + i * go_ld;
       scalar_t* dst = gi_p + i * c;
-      for (int64_t j = 0; j < c; ++j) {
-        const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
-        const acc_t pre = bn_add(bn_mul(centred, scale[j]), b_p[j]);
-        const acc_t grad = static_cast<acc_t>(grow[j]);
-        const acc_t g = pre > acc_t(0) ? grad : acc_t(0);
-        dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
-      }
-    }
-  });
-}
-
-// One row of batch_norm_add_relu's backward: g = grad_out where out > 0 (else 0), stored
-// (it is grad_residual), and x - mean.
-template <typename scalar_t, typename acc_t>
-inline void output_masked_gradient_row(const scalar_t* __restrict__ row,
-                                       const scalar_t* __restrict__ grow,
-                                       const scalar_t* __restrict__ orow,
-                                       const acc_t* __restrict__ mean, int64_t c,
-                                       scalar_t* __restrict__ g_row, acc_t* __restrict__ g_out,
-                                       acc_t* __restrict__ centred_out) {
-  for (int64_t j = 0; j < c; ++j) {
-    const acc_t grad = static_cast<acc_t>(grow[j]);
-    const acc_t g = static_cast<acc_t>(orow[j]) > acc_t(0) ? grad : acc_t(0);
-    g_row[j] = static_cast<scalar_t>(g);  // exact: grad_out's own value, or 0
-    g_out[j] = g;
-    centred_out[j] = bn_sub(static_cast<acc_t>(row[j]), mean[j]);
-  }
-}
-
-// batch_norm_add_relu's backward. Pass 1 writes g = grad_out * (out > 0) into grad_residual
-// while it sums; pass 2 reads g back from there instead of grad_out and out. All [n, c]
-// contiguous.
-template <typename scalar_t, typename acc_t>
-void backward_add_impl(const scalar_t* go_p, const scalar_t* out_p, const scalar_t* x_p, int64_t n,
-                       int64_t c, const acc_t* w_p, const acc_t* mean_p, const acc_t* invstd_p,
-                       scalar_t* gi_p, scalar_t* gr_p, acc_t* gw_p, acc_t* gb_p) {
-  std::vector<acc_t> scale(c);
-  for (int64_t j = 0; j < c; ++j) scale[j] = bn_mul(w_p[j], invstd_p[j]);
-
-  const int64_t chunks = chunk_count(n);
-  std::vector<double> part_g(chunks * c), part_gx(chunks * c);
-  at::parallel_for(0, chunks, 1, [&](int64_t k0, int64_t k1) {
-    std::vector<acc_t> row_g(c), row_centred(c);
-    for (int64_t k = k0; k < k1; ++k) {
-      double* sg = part_g.data() + k * c;
-      double* sgx = part_gx.data() + k * c;
-      std::fill(sg, sg + c, 0.0);
-      std::fill(sgx, sgx + c, 0.0);
-      const int64_t r0 = k * kChunkRows;
-      const int64_t count = chunk_rows(k, n);
-      for (int64_t i = 0; i < count; ++i) {
-        const int64_t at = (r0 + i) * c;
-        output_masked_gradient_row(x_p + at, go_p + at, out_p + at, mean_p, c, gr_p + at,
-                                   row_g.data(), row_centred.data());
+      if (gr_p == nullptr) {
+        const scalar_t* grow = go_p + i * go_ld;
         for (int64_t j = 0; j < c; ++j) {
-          const double g = static_cast<double>(row_g[j]);
-          sg[j] += g;
-          sgx[j] += g * static_cast<double>(row_centred[j]);
+          const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
+          const acc_t pre = bn_add(bn_mul(centred, scale[j]), b_p[j]);
+          const acc_t grad = static_cast<acc_t>(grow[j]);
+          const acc_t g = pre > acc_t(0) ? grad : acc_t(0);
+          dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
+        }
+      } else {
+        const scalar_t* grow = gr_p + i * c;  // g, already masked
+        for (int64_t j = 0; j < c; ++j) {
+          const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
+          const acc_t g = static_cast<acc_t>(grow[j]);
+          dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
         }
       }
     }
   });
-
-  std::vector<acc_t> shift(c), slope(c);
-  merge_backward_sums(part_g, part_gx, n, c, scale.data(), invstd_p, gw_p, gb_p, shift.data(),
-                      slope.data());
-
-  at::parallel_for(0, n, grain_rows(c), [&](int64_t i0, int64_t i1) {
-    for (int64_t i = i0; i < i1; ++i) {
-      const scalar_t* row = x_p + i * c;
-      const scalar_t* grow = gr_p + i * c;
-      scalar_t* dst = gi_p + i * c;
-      for (int64_t j = 0; j < c; ++j) {
-        const acc_t centred = bn_sub(static_cast<acc_t>(row[j]), mean_p[j]);
-        const acc_t g = static_cast<acc_t>(grow[j]);
-        dst[j] = static_cast<scalar_t>(scale[j] * g - shift[j] - slope[j] * centred);
-      }
-    }
-  });
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cpu(
-    const at::Tensor& grad_out, const at::Tensor& input, const at::Tensor& weight,
-    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
-  check_batch_norm_relu_backward_args(grad_out, input, weight, bias, mean, invstd);
+// batch_norm_relu's and batch_norm_add_relu's backward, their arguments checked:
+// (grad_input, grad_residual, grad_weight, grad_bias), out and grad_residual undefined for
+// batch_norm_relu.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> backward_op(
+    const at::Tensor& grad_out, const at::Tensor& out, const at::Tensor& input,
+    const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean,
+    const at::Tensor& invstd) {
   const int64_t n = input.size(0);
   const int64_t c = input.size(1);
   const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
   at::Tensor grad_input = at::empty({n, c}, input.options());
+  at::Tensor grad_residual = out.defined() ? at::empty({n, c}, input.options()) : at::Tensor();
   at::Tensor grad_weight = at::empty({c}, acc);
   at::Tensor grad_bias = at::empty({c}, acc);
-  if (c == 0) return {grad_input, grad_weight, grad_bias};
+  if (c == 0) return {grad_input, grad_residual, grad_weight, grad_bias};
 
   const at::Tensor go = grad_out.contiguous();
+  const at::Tensor o = out.defined() ? out.contiguous() : out;
   const at::Tensor x = input.contiguous();
   AT_DISPATCH_FLOATING_TYPES_AND2(
       at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_relu_backward_cpu", [&] {
         using acc_t = at::opmath_type<scalar_t>;
         const at::Tensor w = weight.contiguous(), b = bias.contiguous();
         const at::Tensor mu = mean.contiguous(), inv = invstd.contiguous();
-        backward_impl<scalar_t, acc_t>(go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c,
-                                       w.data_ptr<acc_t>(), b.data_ptr<acc_t>(),
-                                       mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
-                                       grad_input.data_ptr<scalar_t>(),
-                                       grad_weight.data_ptr<acc_t>(), grad_bias.data_ptr<acc_t>());
+        backward_impl<scalar_t, acc_t>(
+            go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
+            b.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
+            grad_input.data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>(),
+            grad_bias.data_ptr<acc_t>(), o.defined() ? o.data_ptr<scalar_t>() : nullptr,
+            grad_residual.defined() ? grad_residual.data_ptr<scalar_t>() : nullptr);
       });
-  return {grad_input, grad_weight, grad_bias};
+  return {grad_input, grad_residual, grad_weight, grad_bias};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_cpu(const at::Tensor& input,
-                                                                       const at::Tensor& residual,
-                                                                       const at::Tensor& weight,
-                                                                       const at::Tensor& bias,
-                                                                       double eps) {
-  check_batch_norm_add_relu_args(input, residual, weight, bias, eps);
-  const int64_t n = input.size(0);
-  const int64_t c = input.size(1);
-  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
-  at::Tensor out = at::empty({n, c}, input.options());
-  at::Tensor mean = at::empty({c}, acc);
-  at::Tensor invstd = at::empty({c}, acc);
-  if (c == 0) return {out, mean, invstd};
-
-  const at::Tensor x = input.contiguous();
-  const at::Tensor r = residual.contiguous();
-  const at::Tensor w = weight.contiguous();
-  const at::Tensor b = bias.contiguous();
-  AT_DISPATCH_FLOATING_TYPES_AND2(
-      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_cpu", [&] {
-        using acc_t = at::opmath_type<scalar_t>;
-        forward_impl<scalar_t, acc_t>(x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
-                                      b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
-                                      mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(),
-                                      r.data_ptr<scalar_t>());
-      });
-  return {out, mean, invstd};
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cpu(
+    const at::Tensor& grad_out, const at::Tensor& input, const at::Tensor& weight,
+    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
+  check_batch_norm_relu_backward_args(grad_out, input, weight, bias, mean, invstd);
+  const auto grads = backward_op(grad_out, at::Tensor(), input, weight, bias, mean, invstd);
+  return {std::get<0>(grads), std::get<2>(grads), std::get<3>(grads)};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_backward_cpu(
@@ -383,30 +353,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_b
     const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean,
     const at::Tensor& invstd) {
   check_batch_norm_add_relu_backward_args(grad_out, out, input, weight, bias, mean, invstd);
-  const int64_t n = input.size(0);
-  const int64_t c = input.size(1);
-  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
-  at::Tensor grad_input = at::empty({n, c}, input.options());
-  at::Tensor grad_residual = at::empty({n, c}, input.options());
-  at::Tensor grad_weight = at::empty({c}, acc);
-  at::Tensor grad_bias = at::empty({c}, acc);
-  if (c == 0) return {grad_input, grad_residual, grad_weight, grad_bias};
-
-  const at::Tensor go = grad_out.contiguous();
-  const at::Tensor o = out.contiguous();
-  const at::Tensor x = input.contiguous();
-  AT_DISPATCH_FLOATING_TYPES_AND2(
-      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_backward_cpu", [&] {
-        using acc_t = at::opmath_type<scalar_t>;
-        const at::Tensor w = weight.contiguous();
-        const at::Tensor mu = mean.contiguous(), inv = invstd.contiguous();
-        backward_add_impl<scalar_t, acc_t>(
-            go.data_ptr<scalar_t>(), o.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(), n, c,
-            w.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
-            grad_input.data_ptr<scalar_t>(), grad_residual.data_ptr<scalar_t>(),
-            grad_weight.data_ptr<acc_t>(), grad_bias.data_ptr<acc_t>());
-      });
-  return {grad_input, grad_residual, grad_weight, grad_bias};
+  return backward_op(grad_out, out, input, weight, bias, mean, invstd);
 }
 
 // batch_norm_relu_cat: each input is its own segment of the output's columns (and of

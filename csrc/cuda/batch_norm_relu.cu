@@ -649,11 +649,12 @@ void backward_segment(const at::Tensor& like, const scalar_t* go, int64_t ld, co
                                         grad_residual, grad_input, grad_weight, grad_bias, stream);
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Tensor& input,
-                                                                    const at::Tensor& weight,
-                                                                    const at::Tensor& bias,
-                                                                    double eps) {
-  check_batch_norm_relu_args(input, weight, bias, eps);
+// batch_norm_relu's and batch_norm_add_relu's forward, their arguments checked; residual
+// undefined for batch_norm_relu.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> forward_op(const at::Tensor& input,
+                                                          const at::Tensor& residual,
+                                                          const at::Tensor& weight,
+                                                          const at::Tensor& bias, double eps) {
   c10::cuda::CUDAGuard guard(input.device());
   const int64_t n = input.size(0);
   const int64_t c = input.size(1);
@@ -664,6 +665,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Te
   if (c == 0) return {out, mean, invstd};
 
   const at::Tensor x = input.contiguous();
+  const at::Tensor r = residual.defined() ? residual.contiguous() : residual;
   const at::Tensor w = weight.contiguous();
   const at::Tensor b = bias.contiguous();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
@@ -672,25 +674,48 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Te
         using acc_t = at::opmath_type<scalar_t>;
         forward_segment<scalar_t, acc_t>(x, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
                                          b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
-                                         mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(), stream);
+                                         mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(), stream,
+                                         r.defined() ? r.data_ptr<scalar_t>() : nullptr);
       });
   return {out, mean, invstd};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cuda(
-    const at::Tensor& grad_out, const at::Tensor& input, const at::Tensor& weight,
-    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
-  check_batch_norm_relu_backward_args(grad_out, input, weight, bias, mean, invstd);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_cuda(const at::Tensor& input,
+                                                                    const at::Tensor& weight,
+                                                                    const at::Tensor& bias,
+                                                                    double eps) {
+  check_batch_norm_relu_args(input, weight, bias, eps);
+  return forward_op(input, at::Tensor(), weight, bias, eps);
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_cuda(const at::Tensor& input,
+                                                                        const at::Tensor& residual,
+                                                                        const at::Tensor& weight,
+                                                                        const at::Tensor& bias,
+                                                                        double eps) {
+  check_batch_norm_add_relu_args(input, residual, weight, bias, eps);
+  return forward_op(input, residual, weight, bias, eps);
+}
+
+// batch_norm_relu's and batch_norm_add_relu's backward, their arguments checked:
+// (grad_input, grad_residual, grad_weight, grad_bias), out and grad_residual undefined for
+// batch_norm_relu.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> backward_op(
+    const at::Tensor& grad_out, const at::Tensor& out, const at::Tensor& input,
+    const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean,
+    const at::Tensor& invstd) {
   c10::cuda::CUDAGuard guard(input.device());
   const int64_t n = input.size(0);
   const int64_t c = input.size(1);
   const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
   at::Tensor grad_input = at::empty({n, c}, input.options());
+  at::Tensor grad_residual = out.defined() ? at::empty({n, c}, input.options()) : at::Tensor();
   at::Tensor grad_weight = at::empty({c}, acc);
   at::Tensor grad_bias = at::empty({c}, acc);
-  if (c == 0) return {grad_input, grad_weight, grad_bias};
+  if (c == 0) return {grad_input, grad_residual, grad_weight, grad_bias};
 
   const at::Tensor go = grad_out.contiguous();
+  const at::Tensor o = out.defined() ? out.contiguous() : out;
   const at::Tensor x = input.contiguous();
   const at::Tensor w = weight.contiguous();
   const at::Tensor b = bias.contiguous();
@@ -704,40 +729,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cuda(
             x, go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
             b.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
             grad_input.data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>(),
-            grad_bias.data_ptr<acc_t>(), stream);
+            grad_bias.data_ptr<acc_t>(), stream, o.defined() ? o.data_ptr<scalar_t>() : nullptr,
+            grad_residual.defined() ? grad_residual.data_ptr<scalar_t>() : nullptr);
       });
-  return {grad_input, grad_weight, grad_bias};
+  return {grad_input, grad_residual, grad_weight, grad_bias};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_cuda(const at::Tensor& input,
-                                                                        const at::Tensor& residual,
-                                                                        const at::Tensor& weight,
-                                                                        const at::Tensor& bias,
-                                                                        double eps) {
-  check_batch_norm_add_relu_args(input, residual, weight, bias, eps);
-  c10::cuda::CUDAGuard guard(input.device());
-  const int64_t n = input.size(0);
-  const int64_t c = input.size(1);
-  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
-  at::Tensor out = at::empty({n, c}, input.options());
-  at::Tensor mean = at::empty({c}, acc);
-  at::Tensor invstd = at::empty({c}, acc);
-  if (c == 0) return {out, mean, invstd};
-
-  const at::Tensor x = input.contiguous();
-  const at::Tensor r = residual.contiguous();
-  const at::Tensor w = weight.contiguous();
-  const at::Tensor b = bias.contiguous();
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(
-      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_cuda", [&] {
-        using acc_t = at::opmath_type<scalar_t>;
-        forward_segment<scalar_t, acc_t>(x, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
-                                         b.data_ptr<acc_t>(), eps, out.data_ptr<scalar_t>(), c,
-                                         mean.data_ptr<acc_t>(), invstd.data_ptr<acc_t>(), stream,
-                                         r.data_ptr<scalar_t>());
-      });
-  return {out, mean, invstd};
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_relu_backward_cuda(
+    const at::Tensor& grad_out, const at::Tensor& input, const at::Tensor& weight,
+    const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& invstd) {
+  check_batch_norm_relu_backward_args(grad_out, input, weight, bias, mean, invstd);
+  const auto grads = backward_op(grad_out, at::Tensor(), input, weight, bias, mean, invstd);
+  return {std::get<0>(grads), std::get<2>(grads), std::get<3>(grads)};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_backward_cuda(
@@ -745,35 +748,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> batch_norm_add_relu_b
     const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean,
     const at::Tensor& invstd) {
   check_batch_norm_add_relu_backward_args(grad_out, out, input, weight, bias, mean, invstd);
-  c10::cuda::CUDAGuard guard(input.device());
-  const int64_t n = input.size(0);
-  const int64_t c = input.size(1);
-  const at::TensorOptions acc = input.options().dtype(batch_norm_acc_type(input.scalar_type()));
-  at::Tensor grad_input = at::empty({n, c}, input.options());
-  at::Tensor grad_residual = at::empty({n, c}, input.options());
-  at::Tensor grad_weight = at::empty({c}, acc);
-  at::Tensor grad_bias = at::empty({c}, acc);
-  if (c == 0) return {grad_input, grad_residual, grad_weight, grad_bias};
-
-  const at::Tensor go = grad_out.contiguous();
-  const at::Tensor o = out.contiguous();
-  const at::Tensor x = input.contiguous();
-  const at::Tensor w = weight.contiguous();
-  const at::Tensor b = bias.contiguous();
-  const at::Tensor mu = mean.contiguous();
-  const at::Tensor inv = invstd.contiguous();
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(
-      at::kHalf, at::kBFloat16, x.scalar_type(), "batch_norm_add_relu_backward_cuda", [&] {
-        using acc_t = at::opmath_type<scalar_t>;
-        backward_segment<scalar_t, acc_t>(
-            x, go.data_ptr<scalar_t>(), c, x.data_ptr<scalar_t>(), n, c, w.data_ptr<acc_t>(),
-            b.data_ptr<acc_t>(), mu.data_ptr<acc_t>(), inv.data_ptr<acc_t>(),
-            grad_input.data_ptr<scalar_t>(), grad_weight.data_ptr<acc_t>(),
-            grad_bias.data_ptr<acc_t>(), stream, o.data_ptr<scalar_t>(),
-            grad_residual.data_ptr<scalar_t>());
-      });
-  return {grad_input, grad_residual, grad_weight, grad_bias};
+  return backward_op(grad_out, out, input, weight, bias, mean, invstd);
 }
 
 // batch_norm_relu_cat: each input is its own segment of the output's columns (and of
