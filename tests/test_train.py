@@ -383,3 +383,20 @@ def test_compiled_networks_train_like_the_eager_model(setting):
     flat = [torch.cat([g.flatten() for g in grads.values()]) for grads in (compiled_grads, eager_grads)]
     cosine = float(torch.nn.functional.cosine_similarity(*flat, dim=0))
     assert cosine > 0.999, f"the gradients differ in direction (cosine {cosine:.6f})"
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_the_norm_fusion_keys_reach_every_view_cnn(on):
+    """train.branch_norm_cat and train.fused_residual_norm set their flags on every view CNN
+    and every basic block of the model that build_state makes (and leave them off when off)."""
+    from pillar_od.distributed import DistInfo
+    from pillar_od.model.view_net import BasicBlock, ViewNet
+
+    value = str(on).lower()
+    cfg = load_config("synthetic_tiny", [f"train.branch_norm_cat={value}", f"train.fused_residual_norm={value}"])
+    model = training.build_state(cfg, DistInfo(), 100, None).model
+    nets = [m for m in model.modules() if isinstance(m, ViewNet)]
+    blocks = [m for m in model.modules() if isinstance(m, BasicBlock)]
+    assert nets and blocks
+    assert all(net.branch_norm_cat is on for net in nets)
+    assert all(block.fused_residual_norm is on for block in blocks)
