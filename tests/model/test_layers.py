@@ -677,8 +677,16 @@ def test_fuses_branch_norms_only_where_each_branch_would_fuse():
     assert not layers.fuses_branch_norms(norms, [cl, cl], [True, True]), "running statistics"
 
 
+@pytest.fixture
+def float32_convolutions():
+    """cuDNN convolutions in float32, not TF32: TF32 rounds inputs to 10 mantissa bits, so a
+    last-bit difference between two equal paths can become a 1e-3 step downstream."""
+    with torch.backends.cudnn.flags(enabled=True, allow_tf32=False):
+        yield
+
+
 @pytest.mark.cuda
-def test_branch_norm_cat_on_cuda_eager_and_compiled():
+def test_branch_norm_cat_on_cuda_eager_and_compiled(float32_convolutions):
     """On CUDA (the op's CUDA kernels, fused by default), float32: the one-product path,
     eager and compiled, against the branch-by-branch view net."""
     together, apart, weight = _branch_view_nets("cuda", torch.float32)
@@ -695,8 +703,8 @@ def test_branch_norm_cat_on_cuda_eager_and_compiled():
         out.backward(g)
         results.append((out, xi.grad, wi.grad, net))
     *variants, (want_out, want_x, want_w, want_net) = results
-    for out, gx, gw, net in variants:
-        torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4)
+    for kind, (out, gx, gw, net) in zip(("eager", "compiled"), variants):
+        torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4, msg=lambda m, k=kind: f"{k}: {m}")
         torch.testing.assert_close(gx, want_x, rtol=1e-3, atol=1e-3 * want_x.abs().max().item())
         torch.testing.assert_close(gw, want_w, rtol=1e-3, atol=1e-3 * want_w.abs().max().item())
         for (name, a), (_, b) in zip(net.named_buffers(), want_net.named_buffers()):
@@ -782,7 +790,7 @@ def test_batch_norm_add_relu_2d_falls_back_unless_both_canvases_allow_the_op():
 
 
 @pytest.mark.cuda
-def test_fused_residual_norm_on_cuda_eager_and_compiled():
+def test_fused_residual_norm_on_cuda_eager_and_compiled(float32_convolutions):
     """On CUDA (the op's CUDA kernels, fused by default), float32 and bf16 autocast: the
     one-op blocks, eager and compiled, against the separate ops."""
     together, apart = _residual_view_nets("cuda", torch.float32)
@@ -799,8 +807,8 @@ def test_fused_residual_norm_on_cuda_eager_and_compiled():
         out.backward(g)
         results.append((out, xi.grad, net))
     *variants, (want_out, want_x, want_net) = results
-    for out, gx, net in variants:
-        torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4)
+    for kind, (out, gx, net) in zip(("eager", "compiled"), variants):
+        torch.testing.assert_close(out, want_out, rtol=1e-4, atol=1e-4, msg=lambda m, k=kind: f"{k}: {m}")
         torch.testing.assert_close(gx, want_x, rtol=1e-3, atol=1e-3 * want_x.abs().max().item())
         for (name, a), (_, b) in zip(net.named_parameters(), want_net.named_parameters()):
             scale = b.grad.abs().max().item()
