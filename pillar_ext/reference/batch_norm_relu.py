@@ -28,14 +28,22 @@ def batch_norm_relu_reference(
     through the statistics); ``mean`` and ``invstd`` are returned detached, as the op
     defines them without a gradient.
     """
+    pre, mean, invstd = _training_batch_norm(input, weight, bias, eps)
+    return torch.relu(pre).to(input.dtype), mean, invstd
+
+
+def _training_batch_norm(
+    input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(pre, mean, invstd)``: the batch norm of ``input [N, C]``'s rows in the accumulation
+    dtype, rounded as the kernels round it, and its statistics (detached)."""
     x = input.to(accumulation_dtype(input.dtype))
     mean = x.mean(dim=0)
     centred = x - mean
     var = centred.square().mean(dim=0)
     invstd = 1.0 / torch.sqrt(var + eps)
     pre = centred * (weight * invstd) + bias
-    out = torch.relu(pre).to(input.dtype)
-    return out, mean.detach(), invstd.detach()
+    return pre, mean.detach(), invstd.detach()
 
 
 def batch_norm_relu_backward_reference(
@@ -86,14 +94,8 @@ def batch_norm_add_relu_reference(
     ``residual [N, C]`` (input's dtype) added to the pre-activation, in the accumulation
     dtype, before the ReLU; ``out`` rounded once. The same statistics (of ``input`` alone)
     and the same roundings as the kernels: ``((x - mean) * scale + bias) + residual``."""
-    x = input.to(accumulation_dtype(input.dtype))
-    mean = x.mean(dim=0)
-    centred = x - mean
-    var = centred.square().mean(dim=0)
-    invstd = 1.0 / torch.sqrt(var + eps)
-    pre = centred * (weight * invstd) + bias + residual.to(x.dtype)
-    out = torch.relu(pre).to(input.dtype)
-    return out, mean.detach(), invstd.detach()
+    pre, mean, invstd = _training_batch_norm(input, weight, bias, eps)
+    return torch.relu(pre + residual.to(pre.dtype)).to(input.dtype), mean, invstd
 
 
 def batch_norm_add_relu_backward_reference(
