@@ -295,6 +295,9 @@ class PillarOD(nn.Module):
             )
 
         with timer.section("point_mlps"):
+            # The PointNet and the point-wise branch both take the decorated points: padded
+            # and cast for their products once.
+            decorated = self.pointnet.product_input(decorated)
             x = self.pointnet(decorated)
             embeddings = [self.view_embeddings[view.name](x) for view in self.views]
 

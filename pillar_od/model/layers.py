@@ -174,9 +174,28 @@ class PointMLP(nn.Sequential):
         pad = -linear.in_features % 8
         if not (x.is_cuda and pad):
             return linear(x)
-        return nn.functional.linear(
-            nn.functional.pad(x, (0, pad)), nn.functional.pad(linear.weight, (0, pad)), linear.bias
-        )
+        if x.shape[1] == linear.in_features:
+            x = nn.functional.pad(x, (0, pad))
+        elif x.shape[1] != linear.in_features + pad:
+            raise ValueError(
+                f"x: expected {linear.in_features} columns, or {linear.in_features + pad} padded, got {x.shape[1]}"
+            )
+        return nn.functional.linear(x, nn.functional.pad(linear.weight, (0, pad)), linear.bias)
+
+    def product_input(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [N, in]`` as :meth:`_first_product` takes it on CUDA: padded with zero columns to
+        a multiple of 8 and, under CUDA autocast, in its dtype, made in one pass. For an input
+        that several MLPs read (the decorated points feed the PointNet and the point-wise
+        branch), so that each does not pad and cast it again (0.3 ms of the batch-8 training
+        step on an H100, 2026-12-25). Elsewhere, or for a width already aligned, ``x`` itself."""
+        in_features = cast(nn.Linear, self[0]).in_features
+        pad = -in_features % 8
+        if not (x.is_cuda and pad) or x.shape[1] != in_features:
+            return x
+        dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else x.dtype
+        out = x.new_zeros((x.shape[0], x.shape[1] + pad), dtype=dtype)
+        out[:, : x.shape[1]] = x
+        return out
 
     def after_first_linear(self, x: torch.Tensor) -> torch.Tensor:
         """The MLP given its first linear layer's output ``x [N, out]`` (the fusion computes

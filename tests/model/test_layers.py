@@ -616,6 +616,34 @@ def test_point_mlp_pads_an_unaligned_width_on_cuda_to_the_same_product():
         assert mlp._first_product(x).dtype == torch.bfloat16
 
 
+def test_point_mlp_product_input_is_the_input_itself_off_cuda():
+    mlp = layers.PointMLP(29, 16)
+    x = torch.randn(10, 29)
+    assert mlp.product_input(x) is x
+
+
+@pytest.mark.cuda
+def test_point_mlp_takes_its_padded_and_cast_product_input_to_the_same_output():
+    """``product_input`` pads 29 columns to 32 and casts to the autocast dtype in one pass;
+    the MLP given it computes exactly what it computes from the raw input, and refuses
+    another width."""
+    torch.manual_seed(3)
+    mlp = layers.PointMLP(29, 16).cuda()
+    x = torch.randn(1000, 29, device="cuda")
+    for autocast in (False, True):
+        with torch.autocast("cuda", torch.bfloat16, enabled=autocast):
+            prepared = mlp.product_input(x)
+            assert prepared.shape == (1000, 32)
+            assert prepared.dtype == (torch.bfloat16 if autocast else torch.float32)
+            assert torch.equal(prepared[:, 29:], torch.zeros_like(prepared[:, 29:]))
+            assert torch.equal(mlp(prepared), mlp(x))
+            with pytest.raises(ValueError, match="x: expected 29 columns, or 32 padded, got 30"):
+                mlp(prepared[:, :30])
+    aligned = layers.PointMLP(32, 16).cuda()
+    y = torch.randn(10, 32, device="cuda")
+    assert aligned.product_input(y) is y
+
+
 def _branch_view_nets(device="cpu", dtype=torch.float64):
     """A view CNN twice with the same state, the first with branch_norm_cat on; every batch
     norm forced fused (as CUDA training runs it); and a cell weight [K, 3 x 8]."""
